@@ -402,17 +402,69 @@ def benchmark(
         int, typer.Option("--workers", min=0, help="evaluation worker processes (0: one per core)")
     ] = 0,
     ray_address: RayOpt = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            "--preset",
+            help="model sizes: tiny or paper, replacing the suite's (smoke: tiny, paper: paper)",
+        ),
+    ] = None,
+    steps: Annotated[
+        int | None,
+        typer.Option(
+            "--steps",
+            min=1,
+            help="optimiser steps of every trained model, replacing the "
+            "suite's (the paper suite derives them from the paper's epoch rule, capped)",
+        ),
+    ] = None,
+    collect_episodes: Annotated[
+        int | None,
+        typer.Option(
+            "--collect-episodes",
+            min=1,
+            help="expert episodes in the training dataset (smoke: 24, paper: 400)",
+        ),
+    ] = None,
+    eval_episodes: Annotated[
+        int | None,
+        typer.Option(
+            "--eval-episodes",
+            min=1,
+            help="evaluation episodes per scenario and seed, split "
+            "over its weathers (smoke: 2, paper: 10)",
+        ),
+    ] = None,
+    set_: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            help="KEY=VALUE fit-config override for every entry (see `unrest fit "
+            "--help` for the keys), applied after the suite's settings; repeatable",
+        ),
+    ] = None,
     quiet: QuietOpt = False,
 ) -> None:
     """Train every method, ablation and variant on the town dataset, evaluate each on the
-    training town and on the new town over seeds, and write the paper's tables."""
-    from unrest.pipeline.benchmark import run_benchmark
+    training town and on the new town over seeds, and write the paper's tables.
+
+    --preset, --steps, --collect-episodes, --eval-episodes and --set scale a suite to the
+    machine; the results directory records them in suite.json and refuses to be resumed
+    with others."""
+    from unrest.pipeline.benchmark import Scale, run_benchmark
 
     seed_list = [int(s) for s in seeds.split(",") if s.strip()]
     if not seed_list:
         raise ConfigError("--seeds: give at least one seed")
+    scale = Scale(preset, steps, collect_episodes, eval_episodes, tuple(set_ or ()))
     tables = run_benchmark(
-        suite, seed_list, out, workers=workers, progress=not quiet, ray_address=ray_address
+        suite,
+        seed_list,
+        out,
+        workers=workers,
+        progress=not quiet,
+        ray_address=ray_address,
+        scale=scale,
     )
     for name, text in tables.items():
         typer.echo(f"## {name}\n\n{text}")

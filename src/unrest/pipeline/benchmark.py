@@ -21,6 +21,7 @@ import csv
 import io
 import json
 import os
+import platform
 import shutil
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -28,8 +29,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from unrest.config import TRAINED_MODELS, FitConfig, Method, resolve_fit_config
+import unrest
+from unrest.config import TRAINED_MODELS, ConfigError, FitConfig, Method, resolve_fit_config
 from unrest.data.io import load_dataset, save_dataset
 from unrest.engine.checkpoint import atomic_write_bytes, atomic_write_json
 from unrest.evaluation.evaluate import (
@@ -151,6 +154,76 @@ METRICS = (
 )
 
 
+@dataclass(frozen=True)
+class Scale:
+    """Overrides of a suite's size, so that one suite runs at the scale a machine allows
+    (``unrest benchmark --preset --steps --collect-episodes --eval-episodes --set``)."""
+
+    preset: str | None = None  # None keeps the suite's
+    steps: int | None = None  # optimiser steps of every trained model
+    collect_episodes: int | None = None
+    eval_episodes: int | None = None  # per scenario and seed
+    settings: tuple[str, ...] = ()  # --set assignments applied to every entry, last
+
+
+def scaled(suite: Suite, scale: Scale) -> Suite:
+    settings = [*suite.settings, *scale.settings]
+    if scale.steps is not None:
+        settings += [f"{m}.train.steps={scale.steps}" for m in TRAINED_MODELS]
+    return replace(
+        suite,
+        preset=scale.preset or suite.preset,
+        collect_episodes=scale.collect_episodes or suite.collect_episodes,
+        eval_episodes=scale.eval_episodes or suite.eval_episodes,
+        settings=tuple(settings),
+    )
+
+
+def describe_suite(suite: Suite) -> dict[str, Any]:
+    """What a results directory was made with: every size, setting and scenario."""
+    return {
+        "suite": suite.name,
+        "preset": suite.preset,
+        "collect_episodes": suite.collect_episodes,
+        "eval_episodes": suite.eval_episodes,
+        "settings": list(suite.settings),
+        "env_kwargs": {k: list(v) if isinstance(v, tuple) else v for k, v in suite.env_kwargs},
+        "scenarios": [
+            {"name": s.name, "town": s.town, "weathers": list(s.weathers)} for s in suite.scenarios
+        ],
+        "entries": [e.name for e in suite.entries],
+    }
+
+
+def record_suite(out: Path, suite: Suite, seeds: Sequence[int]) -> None:
+    """Write ``out/suite.json``; refuse a directory that an other suite or scale made, so that
+    a resumed run never mixes results of two configurations."""
+    described = describe_suite(suite)
+    path = out / "suite.json"
+    if path.is_file():
+        previous = json.loads(path.read_text())
+        changed = [k for k, v in described.items() if previous.get(k) != v]
+        if changed:
+            raise ConfigError(
+                f"{out} holds results of another configuration ({', '.join(changed)} differ "
+                f"from {path}); give another --out, or the same suite and scale to resume"
+            )
+        seeds = [*previous.get("seeds", []), *(s for s in seeds if s not in previous["seeds"])]
+    record = {
+        **described,
+        "seeds": list(seeds),
+        "package_version": unrest.__version__,
+        "torch_version": torch.__version__,
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(),
+            "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+        },
+    }
+    atomic_write_json(path, record)
+
+
 def entry_config(suite: Suite, entry: Entry, seed: int) -> FitConfig:
     config = resolve_fit_config(suite.preset, assignments=[*suite.settings, *entry.settings])
     return replace(config, method=entry.method, seed=seed)
@@ -175,13 +248,16 @@ def run_benchmark(
     workers: int = 0,
     progress: bool = True,
     ray_address: str | None = None,
+    scale: Scale = Scale(),
 ) -> dict[str, str]:
     if suite_name not in SUITES:
-        raise KeyError(f"unknown suite {suite_name!r}; suites: {', '.join(SUITES)}")
-    suite = SUITES[suite_name]
+        raise ConfigError(f"unknown suite {suite_name!r}; suites: {', '.join(SUITES)}")
+    suite = scaled(SUITES[suite_name], scale)
+    for entry in suite.entries:  # a bad --set fails here, before any work
+        entry_config(suite, entry, seeds[0] if seeds else 0)
     workers = workers or (os.cpu_count() or 1)
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "suite.json", {"suite": suite_name, "seeds": list(seeds)})
+    record_suite(out, suite, seeds)
     env_kwargs = dict(suite.env_kwargs)
     data_path = out / "data" / "town.npz"
     if not data_path.exists():
