@@ -8,9 +8,9 @@ import torch
 
 import unrest.models.gpt as gpt_mod
 from unrest.config import GPTConfig
+from unrest.models.decision import DecisionSpec, DecisionTransformer
 from unrest.models.layers import MemberLayerNorm, MemberLinear
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
-from unrest.uncertainty.estimate import read_predictions
 
 
 def model(read_at: str, k: int, dropout: float = 0.0) -> ReturnTransformer:
@@ -31,16 +31,64 @@ def model(read_at: str, k: int, dropout: float = 0.0) -> ReturnTransformer:
 
 @pytest.mark.parametrize("read_at", ["before_state", "state"])
 @pytest.mark.parametrize("k", [1, 3])
-def test_read_predictions_equal_the_full_forward(read_at: str, k: int) -> None:
+def test_reading_one_step_equals_the_full_forward(read_at: str, k: int) -> None:
     m = model(read_at, k)
     states, actions = torch.randn(9, 6, 4), torch.randn(9, 6, 2)
     read = torch.tensor([0, 1, 2, 3, 4, 5, 5, 2, 0])
     with torch.no_grad():
         mean, var = m.predict(states, actions)
-        got_mean, got_var = read_predictions(m, states, actions, read)
+        got_mean, got_var = m.predict(states, actions, read=read)
     rows = torch.arange(9)
     torch.testing.assert_close(got_mean, mean[:, rows, read], rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(got_var, var[:, rows, read], rtol=1e-5, atol=1e-6)
+
+
+def test_a_span_conditioned_model_reads_one_step_as_the_full_forward() -> None:
+    torch.manual_seed(0)
+    spec = ReturnModelSpec(
+        obs_dim=4, act_dim=2, context=6, read_at="state", n_members=1,
+        gpt=GPTConfig(n_layer=2, n_head=2, n_embd=16, dropout=0.0), span_horizon=7,
+    )  # fmt: skip
+    m = ReturnTransformer(spec).eval()
+    states, actions = torch.randn(5, 6, 4), torch.randn(5, 6, 2)
+    spans = torch.randint(1, 8, (5, 6))
+    read = torch.tensor([5, 0, 3, 5, 1])
+    with torch.no_grad():
+        mean, var = m.predict(states, actions, spans)
+        got_mean, got_var = m.predict(states, actions, spans, read=read)
+    rows = torch.arange(5)
+    torch.testing.assert_close(got_mean, mean[:, rows, read], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(got_var, var[:, rows, read], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [
+        {"condition": "segmented", "use_global_return": True},
+        {"condition": "segmented", "span_as_token": True},
+        {"condition": "return_to_go"},
+        {"condition": "none"},
+    ],
+)
+def test_the_policy_reads_one_step_as_the_full_forward(settings: dict[str, object]) -> None:
+    torch.manual_seed(0)
+    gpt = GPTConfig(n_layer=2, n_head=2, n_embd=16, dropout=0.0)
+    spec = DecisionSpec(obs_dim=4, act_dim=2, discrete=False, context=6, gpt=gpt, horizon=9,
+                        global_return_high=5.0, **settings)  # type: ignore[arg-type]  # fmt: skip
+    m = DecisionTransformer(spec).eval()
+    b = 5
+    inputs = {
+        "states": torch.randn(b, 6, 4),
+        "actions": torch.randn(b, 6, 2),
+        "returns": torch.randn(b, 6),
+        "spans": torch.randint(0, 10, (b, 6)),
+        "global_returns": torch.rand(b, 6) * 5,
+    }
+    read = torch.tensor([5, 0, 2, 5, 3])
+    with torch.no_grad():
+        full = m(**inputs)
+        got = m(**inputs, read=read)
+    torch.testing.assert_close(got, full[torch.arange(b), read], rtol=1e-5, atol=1e-6)
 
 
 def test_one_member_layers_equal_the_batched_form() -> None:

@@ -90,8 +90,11 @@ class DecisionTransformer(nn.Module):
         returns: torch.Tensor | None = None,  # [B, T] raw R^h_t (segmented) or R_t (DT)
         spans: torch.Tensor | None = None,  # [B, T] int64 h_t, 0 = dummy (segmented only)
         global_returns: torch.Tensor | None = None,  # [B, T] raw R_t (global-return one-hot)
+        read: torch.Tensor | None = None,  # [B] int64: predict only at this step of each window
     ) -> torch.Tensor:
-        """Action predictions ``[B, T, act_dim]`` (tanh-squashed, or logits if discrete)."""
+        """Action predictions ``[B, T, act_dim]`` (tanh-squashed, or logits if discrete), or
+        ``[B, act_dim]`` at step ``read`` of each window (the planner's case: the same numbers
+        as indexing the full output, without the last block's work on the other tokens)."""
         s = self.spec
         xs = self.embed_state(states, shared=True)  # [1, B, T, d]
         xa = self.embed_action(actions, shared=True)
@@ -112,11 +115,15 @@ class DecisionTransformer(nn.Module):
         streams += [xs, xa]
         n = len(streams)
         tokens = interleave(*streams)[:, :, :-1]  # a_T is never needed to predict a_T
-        out = self.gpt(tokens)[0]  # [B, n * T - 1, d]
-        feats = out[:, n - 2 :: n]  # the token of s_t  # [B, T, d]
+        if read is None:
+            feats = self.gpt(tokens)[0][:, n - 2 :: n]  # the token of s_t  # [B, T, d]
+        else:
+            feats = self.gpt(tokens, read=n * read + n - 2)[0]  # [B, d]
         if s.use_global_return:
             if global_returns is None:
                 raise ValueError("the global-return embedding needs global_returns")
+            if read is not None:
+                global_returns = global_returns[torch.arange(len(read)), read]  # [B]
             feats = torch.cat([feats, self.global_return_one_hot(global_returns)], dim=-1)
         logits = self.head(self.head_norm(feats))
         return logits if s.discrete else torch.tanh(logits)

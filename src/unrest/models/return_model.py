@@ -80,23 +80,30 @@ class ReturnTransformer(nn.Module):
         states: torch.Tensor,  # [B, T, obs_dim], normalised
         actions: torch.Tensor,  # [B, T, act_dim]
         spans: torch.Tensor | None = None,  # [B, T] int64 in 1..H, span-conditioned models only
+        read: torch.Tensor | None = None,  # [B] int64: predict only at this step of each window
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Standardised (mean, log_var), each ``[K, B, T]``: the prediction for every step."""
+        """Standardised (mean, log_var), each ``[K, B, T]`` (every step), or ``[K, B]`` at step
+        ``read`` of each window: the same numbers as indexing the full output, at less cost
+        (the tokens after the read one are dropped, causal attention cannot see them, and the
+        last block runs only the read token)."""
         b, t, _ = states.shape
         k = self.spec.n_members
         xs = self.embed_state(states, shared=True)  # [K, B, T, d]
         xa = self.embed_action(actions, shared=True)  # [K, B, T, d]
         pairs = torch.stack([xs, xa], dim=3).reshape(k, b, 2 * t, -1)[:, :, :-1]  # drop a_T
         tokens = torch.cat([self.start.expand(k, b, 1, -1), pairs], dim=2)  # [K, B, 2T, d]
-        out = self.gpt(tokens)
-        # s_t sits at token 2t + 1 (0-based t); the token before it at 2t.
+        # s_t sits at token 2t + 1 (0-based t); the token before it (start or a_{t-1}) at 2t.
         first = 0 if self.spec.read_at == "before_state" else 1
-        feats = out[:, :, first::2]  # [K, B, T, d]
+        if read is None:
+            feats = self.gpt(tokens)[:, :, first::2]  # [K, B, T, d]
+        else:
+            feats = self.gpt(tokens, read=2 * read + first)  # [K, B, d]
+            spans = None if spans is None else spans[torch.arange(b), read]  # [B]
         if self.spec.span_horizon > 0:
             if spans is None:
                 raise ValueError("a span-conditioned return model needs spans")
             feats = torch.cat([feats, self.embed_span(spans)], dim=-1)
-        raw = self.head(feats)  # [K, B, T, 2]
+        raw = self.head(feats)  # [K, B, (T,) 2]
         mean = raw[..., 0]
         log_var = bound_log_var(raw[..., 1], self.spec.min_log_var, self.spec.max_log_var)
         return mean, log_var
@@ -121,9 +128,11 @@ class ReturnTransformer(nn.Module):
         states: torch.Tensor,
         actions: torch.Tensor,
         spans: torch.Tensor | None = None,
+        read: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-member (mean, var) in raw return units, each ``[K, B, T]``."""
-        mean, log_var = self(states, actions, spans)
+        """Per-member (mean, var) in raw return units, each ``[K, B, T]`` (or ``[K, B]`` at
+        step ``read``, as ``forward``)."""
+        mean, log_var = self(states, actions, spans, read)
         std = self.spec.target_std
         return mean * std + self.spec.target_mean, torch.exp(log_var) * std**2
 

@@ -169,10 +169,12 @@ class BatchPlanner:
         spans = torch.full(cols.shape, self.horizon, dtype=torch.int64, device=self.device)
         with inference(self.truncated):
             mean, var = self.truncated.predict(
-                self._rows(h.states, cols), self._rows(h.actions, cols), spans
-            )
-        rows = np.arange(self.n)
-        mu, sd = mean[0].cpu().numpy()[rows, read], np.sqrt(var[0].cpu().numpy()[rows, read])
+                self._rows(h.states, cols),
+                self._rows(h.actions, cols),
+                spans,
+                read=torch.from_numpy(read).to(self.device),
+            )  # [1, N] each
+        mu, sd = mean[0].cpu().numpy(), np.sqrt(var[0].cpu().numpy())
         return np.asarray(mu + self.z_eta * sd, dtype=np.float64)
 
     def _policy_action(self, model: DecisionTransformer) -> np.ndarray:
@@ -185,8 +187,9 @@ class BatchPlanner:
                 returns=self._rows(h.returns, cols),
                 spans=self._rows(h.spans, cols),
                 global_returns=self._rows(h.global_returns, cols),
-            )
-        return np.asarray(out.cpu().numpy()[np.arange(self.n), read], dtype=np.float32)
+                read=torch.from_numpy(read).to(self.device),
+            )  # [N, act_dim]
+        return np.asarray(out.cpu().numpy(), dtype=np.float32)
 
     def act(self, observations: np.ndarray, rewards: np.ndarray) -> np.ndarray:
         """observations [N, obs_dim], rewards [N] of the previous actions -> actions.

@@ -15,7 +15,7 @@ import torch
 
 from unrest.data.windows import PackedDataset, gather, history_index
 from unrest.engine.trainer import inference
-from unrest.models.return_model import ReturnTransformer, bound_log_var, mixture_moments
+from unrest.models.return_model import ReturnTransformer, mixture_moments
 from unrest.uncertainty.kl import KLForm, kl_divergence
 
 
@@ -34,36 +34,8 @@ def ensemble_prediction(
     model: ReturnTransformer, states: torch.Tensor, actions: torch.Tensor, read: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Mixture (mean, var) ``[B]`` of an ensemble at position ``read`` [B] of each window."""
-    mean, var = read_predictions(model, states, actions, read)  # [K, B]
+    mean, var = model.predict(states, actions, read=read)  # [K, B]
     return mixture_moments(mean, var)
-
-
-def read_predictions(
-    model: ReturnTransformer, states: torch.Tensor, actions: torch.Tensor, read: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-member (mean, var) ``[K, B]`` in raw units at timestep ``read`` [B] of each window.
-
-    The same numbers as ``model.predict(states, actions)[..][:, rows, read]``, at less cost:
-    the tokens after the read one are dropped (causal attention: they cannot change it) and
-    the last block runs only the read token (``GPT.forward(read=...)``). It retraces
-    ``ReturnTransformer.forward`` on the model's own modules; the equality tests against the
-    per-timestep loop (tests/uncertainty) hold the two together.
-    """
-    spec = model.spec
-    if spec.span_horizon > 0:
-        raise ValueError("read_predictions serves the return ensembles, not span models")
-    b, t, _ = states.shape
-    k = spec.n_members
-    xs = model.embed_state(states, shared=True)  # [K, B, T, d]
-    xa = model.embed_action(actions, shared=True)
-    pairs = torch.stack([xs, xa], dim=3).reshape(k, b, 2 * t, -1)[:, :, :-1]
-    tokens = torch.cat([model.start.expand(k, b, 1, -1), pairs], dim=2)  # [K, B, 2T, d]
-    # s_t sits at token 2t + 1; the token before it (start or a_{t-1}) at 2t.
-    token = 2 * read + (0 if spec.read_at == "before_state" else 1)
-    feats = model.gpt(tokens, read=token)  # [K, B, d]
-    raw = model.head(feats)  # [K, B, 2]
-    log_var = bound_log_var(raw[..., 1], spec.min_log_var, spec.max_log_var)
-    return raw[..., 0] * spec.target_std + spec.target_mean, torch.exp(log_var) * spec.target_std**2
 
 
 def label_uncertainty(
