@@ -1,9 +1,10 @@
 """Item 4: nearest-neighbour uncertainty query over 1M 37-d states, k = 5.
 
 For every backend: build time, single-query latency (the planner asks for one state at a
-time) p50 / p99, and recall@5 against exact search, on two state sets:
-``uniform`` (i.i.d. uniform points: no structure, the worst case of every index) and
-``driving`` (a Gaussian mixture shaped like driving states, see ``data.py``).
+time) p50 / p99, and recall@5 against exact search, on the state sets of ``data.py``:
+``uniform`` (i.i.d. uniform points: no structure, the worst case of every index),
+``driving`` (a Gaussian mixture shaped like driving states) and, with ``--town-data FILE``,
+``town`` (real town observations; queries from held-out episodes).
 
 Backends: the paper's scipy cKDTree; sklearn's KDTree if installed; exact brute force on
 BLAS (``unrest``'s torch ``exact`` backend, and plain numpy); ``unrest``'s IVF index at
@@ -19,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from common import parser, percentiles_ms, report, set_threads, write_result
-from data import make_states, query_states
+from data import make_states, query_states, town_states
 from unrest.uncertainty.predictors import (
     ExactIndex,
     IVFIndex,
@@ -81,10 +82,14 @@ def numpy_brute(states: np.ndarray) -> Any:
 
 
 def run_kind(kind: str, args: Any) -> dict[str, Any]:
-    n, d = args.states, 37
+    if kind == "town":
+        states, queries = town_states(args.town_data, args.states, args.queries)
+        n, d = states.shape
+    else:
+        n, d = args.states, 37
+        states = make_states(kind, n, d, seed=0)
+        queries = query_states(kind, d, args.queries, np.random.default_rng(1))
     print(f"{kind}: {n} states, {d} dims", flush=True)
-    states = make_states(kind, n, d, seed=0)
-    queries = query_states(kind, d, args.queries, np.random.default_rng(1))
     truth = ExactIndex(states).query(queries, K)  # exact, float64-refined
     slow = queries[: args.slow_queries]
 
@@ -171,11 +176,17 @@ def main() -> None:
     p.add_argument("--queries", type=int, default=300)
     p.add_argument("--slow-queries", type=int, default=15, help="queries for the slow backends")
     p.add_argument("--hnsw-states", type=int, default=100_000, help="HNSW subset (0: skip)")
+    p.add_argument(
+        "--town-data",
+        help="a town dataset file (unrest collect --env unrest/Town-v0): also measure on its "
+        "real states, up to --states of them",
+    )
     args = p.parse_args()
     if args.quick:
         args.states, args.queries, args.slow_queries, args.hnsw_states = 100_000, 100, 20, 20_000
     threads = set_threads(args.threads)
-    kinds = [run_kind(kind, args) for kind in ("driving", "uniform")]
+    names = ("driving", "uniform", *(("town",) if args.town_data else ()))
+    kinds = [run_kind(kind, args) for kind in names]
     summary: dict[str, Any] = {}
     for kind in kinds:
         rows = kind["rows"]

@@ -6,6 +6,9 @@
 directions (speeds, gaps and the smooth curve of the next waypoints move together), plus
 "absent object" dimensions pinned at their default maximum in part of the modes, then
 standardised per dimension as the planner's normalised states are.
+``town``: real observations of ``unrest/Town-v0`` from a dataset file (``unrest collect``),
+normalised with the dataset's statistics as the planner's are; the queries come from
+episodes held out of the index (the planner meets states it has not stored).
 """
 
 from __future__ import annotations
@@ -56,3 +59,20 @@ def query_states(kind: str, d: int, n: int, rng: np.random.Generator) -> np.ndar
 def make_states(kind: str, n: int, d: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     return uniform_states(n, d, rng) if kind == "uniform" else driving_states(n, d, rng)
+
+
+def town_states(path: str, n: int, n_queries: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indexed states (the first ``n`` of all but the last tenth of the episodes) and query
+    states (drawn from that held-out tenth) of a town dataset, normalised."""
+    from unrest.data.io import load_dataset
+
+    dataset = load_dataset(path)
+    norm = dataset.norm_stats()
+    episodes = dataset.episodes
+    held_out = max(1, len(episodes) // 10)
+    stored = np.concatenate([e.observations[:-1] for e in episodes[:-held_out]])[:n]
+    fresh = np.concatenate([e.observations[:-1] for e in episodes[-held_out:]])
+    pick = np.random.default_rng(1).choice(
+        len(fresh), size=min(n_queries, len(fresh)), replace=False
+    )
+    return norm.normalize(stored), norm.normalize(fresh[pick])

@@ -7,15 +7,21 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import pytest
+
+from unrest.config import ConfigError
 from unrest.pipeline.benchmark import (
     ENTRIES,
     EXPERT,
     SUITES,
     Entry,
+    Scale,
     entry_config,
     markdown_table,
+    record_suite,
     reuse_stages,
     run_benchmark,
+    scaled,
     write_tables,
 )
 from unrest.pipeline.collect import expert_dataset
@@ -56,6 +62,40 @@ def test_tables_average_episodes_per_seed_then_report_mean_and_std_over_seeds(
         "n": 2,
     } in sensitivity
     assert (tmp_path / "all_episodes.csv").read_text().count("\n") == len(rows) + 1
+
+
+def test_a_scale_replaces_the_suites_sizes_and_every_models_steps() -> None:
+    paper = SUITES["paper"]
+    suite = scaled(paper, Scale("tiny", 300, 50, 4, ("predictor.network_steps=7",)))
+    assert (suite.preset, suite.collect_episodes, suite.eval_episodes) == ("tiny", 50, 4)
+    assert suite.scenarios == paper.scenarios and suite.entries == paper.entries
+    config = entry_config(suite, next(e for e in ENTRIES if e.name == "UNREST"), 1)
+    steps = {m: getattr(config, m).train.steps for m in ("returns", "policy", "truncated")}
+    assert steps == {"returns": 300, "policy": 300, "truncated": 300}
+    assert config.marwil.train.steps == 300 and config.predictor.network_steps == 7
+    assert config.policy.gpt.n_embd == 32  # the tiny preset
+    assert scaled(paper, Scale()) == paper
+
+
+def test_a_results_directory_refuses_another_scale_and_keeps_its_seeds(tmp_path: Path) -> None:
+    smoke = SUITES["smoke"]
+    record_suite(tmp_path, smoke, [1])
+    record_suite(tmp_path, smoke, [2, 1])  # a resume with another seed: merged
+    recorded = json.loads((tmp_path / "suite.json").read_text())
+    assert recorded["seeds"] == [1, 2] and recorded["collect_episodes"] == 24
+    assert recorded["package_version"] and recorded["machine"]["cpu_count"]
+    before = (tmp_path / "suite.json").read_bytes()
+    with pytest.raises(ConfigError, match="collect_episodes"):
+        record_suite(tmp_path, scaled(smoke, Scale(collect_episodes=99)), [1])
+    assert (tmp_path / "suite.json").read_bytes() == before
+
+
+def test_a_bad_setting_fails_before_anything_is_written(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no_such"):
+        run_benchmark("smoke", [1], tmp_path / "out", scale=Scale(settings=("no_such.key=1",)))
+    with pytest.raises(ConfigError, match="unknown suite"):
+        run_benchmark("nope", [1], tmp_path / "out")
+    assert not (tmp_path / "out").exists()
 
 
 def test_an_ablation_reuses_the_base_runs_return_ensembles(tmp_path: Path) -> None:
