@@ -484,6 +484,20 @@ def report(
         str, typer.Option("--seeds", help="episode seeds of the rollout figures")
     ] = "0",
     device: Annotated[str, typer.Option("--device", help="torch device")] = "cpu",
+    env: Annotated[
+        str | None,
+        typer.Option(
+            "--env", help="env id of the rollouts (default: the env the dataset is named after)"
+        ),
+    ] = None,
+    runs: Annotated[
+        str | None,
+        typer.Option(
+            "--runs",
+            help="only the runs whose path under DIRECTORY/runs matches this pattern "
+            "(fnmatch, e.g. 'unrest/*')",
+        ),
+    ] = None,
 ) -> None:
     """Draw every figure the directory's contents allow (paper Figs. 5, 7-10) into
     DIRECTORY/figures, with a README listing them and any that were skipped."""
@@ -497,6 +511,8 @@ def report(
         episode_seeds=tuple(int(s) for s in seeds.split(",") if s.strip()),
         rollouts=rollouts,
         device=device,
+        env_id=env,
+        runs=runs,
     )
     for path in paths:
         typer.echo(str(path))

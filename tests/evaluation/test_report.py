@@ -338,6 +338,10 @@ def test_build_report_on_a_results_dir(results: Path, tmp_path: Path) -> None:
     readme = (root / "figures" / "README.md").read_text()
     assert "bc: a bc run" in readme
     assert "no env id known" in readme
+    # --runs keeps the figures to the matching runs.
+    only_bc = report.build_report(root, rollouts=False, runs="bc*")
+    assert not any("unrest_" in p.name for p in only_bc)
+    assert "unrest: " not in (root / "figures" / "README.md").read_text()
     # Nothing to find: every figure skipped with a note, no crash.
     empty = tmp_path / "empty"
     empty.mkdir()

@@ -22,6 +22,7 @@ so that a test or a closing note can quote them:
 from __future__ import annotations
 
 import csv
+import fnmatch
 import functools
 import json
 import logging
@@ -1058,10 +1059,17 @@ def infer_env_id(run_dir: Path) -> str | None:
     return None
 
 
-def _find_runs(directory: Path) -> list[Path]:
+def _find_runs(directory: Path, pattern: str | None = None) -> list[Path]:
+    """The run itself, or the runs under ``directory/runs`` whose path relative to it matches
+    ``pattern`` (fnmatch, e.g. ``unrest/*``; None: all)."""
     if (directory / "run.json").is_file():
         return [directory]
-    return sorted(p.parent for p in directory.glob("runs/**/run.json"))
+    runs = sorted(p.parent for p in directory.glob("runs/**/run.json"))
+    if pattern is None:
+        return runs
+    return [
+        r for r in runs if fnmatch.fnmatch(r.relative_to(directory / "runs").as_posix(), pattern)
+    ]
 
 
 def _slug(directory: Path, run_dir: Path) -> str:
@@ -1101,6 +1109,7 @@ def build_report(
     detail_runs: int | None = 1,
     max_steps: int = 1000,
     device: str = "cpu",
+    runs: str | None = None,
 ) -> list[Path]:
     """Write every figure ``directory`` has the inputs for into ``directory / "figures"``.
 
@@ -1112,8 +1121,9 @@ def build_report(
     training dataset: ``dataset``, else a matching file found near the run, see
     :func:`find_dataset`) and, when ``rollouts``, planner rollouts for ``episode_seeds`` in
     ``env_id`` (default: the env the dataset is named after) with rendered frames (Fig. 5, 7).
-    Missing inputs skip a figure with a one-line note in ``figures/README.md``; the numbers
-    drawn go to ``figures/numbers.json``. Returns the paths of the PNGs written.
+    ``runs`` (fnmatch on the path under ``runs/``, e.g. ``unrest/*``) keeps the figures to the
+    matching runs. Missing inputs skip a figure with a one-line note in ``figures/README.md``;
+    the numbers drawn go to ``figures/numbers.json``. Returns the paths of the PNGs written.
     """
     directory = Path(directory)
     out = directory / "figures"
@@ -1121,9 +1131,11 @@ def build_report(
     written: list[Path] = []
     notes: list[str] = []
     numbers: dict[str, Any] = {}
-    runs = _find_runs(directory)
-    if not runs:
-        notes.append(f"no fitted run (run.json) in {directory} or under its runs/")
+    pattern = runs
+    runs_found = _find_runs(directory, pattern)
+    if not runs_found:
+        where = f" matching {pattern!r}" if pattern else ""
+        notes.append(f"no fitted run (run.json){where} in {directory} or under its runs/")
     seeds = list(episode_seeds)
     cache: dict[Path, Any] = {}
     detailed = 0
@@ -1138,7 +1150,7 @@ def build_report(
             return
         written.append(path)
 
-    for run_dir in runs:
+    for run_dir in runs_found:
         slug = _slug(directory, run_dir)
         name = slug.rstrip("_") or run_dir.name
         try:
