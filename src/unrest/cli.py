@@ -91,6 +91,14 @@ RayOpt = Annotated[
         "local instance; needs the ray extra) instead of local worker processes",
     ),
 ]
+RetryFailedOpt = Annotated[
+    bool,
+    typer.Option(
+        "--retry-failed",
+        help="run the episodes recorded as failed again (after a fix); their new results "
+        "supersede the failed rows",
+    ),
+]
 EnvKwargsOpt = Annotated[
     str,
     typer.Option(
@@ -292,6 +300,7 @@ def evaluate(
     device: Annotated[str, typer.Option("--device", help="torch device")] = "cpu",
     env_kwargs: EnvKwargsOpt = "{}",
     ray_address: RayOpt = None,
+    retry_failed: RetryFailedOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Evaluate a fitted run (or the env's expert) and write per-episode results."""
@@ -322,6 +331,7 @@ def evaluate(
         env_kwargs=_env_kwargs(env_kwargs),
         progress=not quiet,
         ray_address=ray_address,
+        retry_failed=retry_failed,
     )
     typer.echo(json.dumps(summary, indent=2))
 
@@ -443,6 +453,7 @@ def benchmark(
             "--help` for the keys), applied after the suite's settings; repeatable",
         ),
     ] = None,
+    retry_failed: RetryFailedOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
     """Train every method, ablation and variant on the town dataset, evaluate each on the
@@ -465,6 +476,7 @@ def benchmark(
         progress=not quiet,
         ray_address=ray_address,
         scale=scale,
+        retry_failed=retry_failed,
     )
     for name, text in tables.items():
         typer.echo(f"## {name}\n\n{text}")

@@ -99,3 +99,30 @@ def test_the_same_jobs_run_on_a_local_ray_instance(tmp_path: Path) -> None:
     for survivor in (HANGS_ONCE, DIES_ONCE):  # the hung task is cancelled, the dead retried
         assert rows[survivor]["return"] == 4.0
     assert summary["failed"] == 1
+
+
+def test_retry_failed_reruns_only_the_failed_episodes(tmp_path: Path) -> None:
+    out = tmp_path / "eval.jsonl"
+    common = {"episodes": 3, "seed": 0, "env_kwargs": {"marker_dir": str(tmp_path)}}
+    evaluate(ENV_ID, ZeroPolicy(), out=out, n_envs=1, progress=False, **common)  # type: ignore[arg-type]
+    # An episode recorded as failed (say, by an env bug since fixed) ...
+    with out.open("a") as f:
+        f.write('{"episode": 1, "failed": true, "reason": "an old bug"}\n')
+    lines = out.read_text().splitlines()
+    summary = evaluate(ENV_ID, ZeroPolicy(), out=out, n_envs=1, progress=False, **common)  # type: ignore[arg-type]
+    assert summary["failed"] == 1 and out.read_text().splitlines() == lines  # resume: kept
+    # ... is run again with retry_failed, and its new row supersedes the failed one.
+    summary = evaluate(
+        ENV_ID,
+        ZeroPolicy(),
+        out=out,
+        n_envs=1,
+        progress=False,
+        retry_failed=True,
+        **common,  # type: ignore[arg-type]
+    )
+    new_lines = out.read_text().splitlines()
+    assert new_lines[: len(lines)] == lines and len(new_lines) == len(lines) + 1
+    rows = finished_episodes(out)
+    assert summary["failed"] == 0 and summary["episodes"] == 3
+    assert rows[1]["return"] == rows[0]["return"] and not rows[1].get("failed")

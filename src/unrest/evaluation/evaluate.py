@@ -297,10 +297,17 @@ class Attempts:
 
 
 def plan_jobs(
-    setting: Setting, episodes: int, out: Path, label: dict[str, Any] | None = None
+    setting: Setting,
+    episodes: int,
+    out: Path,
+    label: dict[str, Any] | None = None,
+    retry_failed: bool = False,
 ) -> list[Job]:
-    """The episodes of ``out`` that are not finished yet."""
-    done = finished_episodes(out)
+    """The episodes of ``out`` that are not finished yet (and, with ``retry_failed``, those
+    recorded as failed: their new rows, appended later, supersede the failed ones)."""
+    done = {
+        i for i, row in finished_episodes(out).items() if not (retry_failed and row.get("failed"))
+    }
     items = tuple(sorted((label or {}).items()))
     return [Job(setting, i, out, items) for i in range(episodes) if i not in done]
 
@@ -421,10 +428,16 @@ def evaluate_files(
     episode_timeout: float = 600.0,
     progress: bool = True,
     ray_address: str | None = None,
+    retry_failed: bool = False,
 ) -> list[dict[str, Any]]:
-    """Run the unfinished episodes of every file in one executor, then summarise each file
-    (the summary goes beside it); returns the summaries in the order of ``files``."""
-    jobs = [job for f in files for job in plan_jobs(f.setting, f.episodes, f.out, dict(f.label))]
+    """Run the unfinished episodes of every file in one executor (``retry_failed``: the failed
+    ones too), then summarise each file (the summary goes beside it); returns the summaries in
+    the order of ``files``."""
+    jobs = [
+        job
+        for f in files
+        for job in plan_jobs(f.setting, f.episodes, f.out, dict(f.label), retry_failed)
+    ]
     run_jobs(
         jobs,
         workers=workers,
@@ -455,8 +468,10 @@ def evaluate(
     progress: bool = True,
     label: dict[str, Any] | None = None,
     ray_address: str | None = None,
+    retry_failed: bool = False,
 ) -> dict[str, Any]:
-    """Run ``episodes`` episodes (resuming ``out``) and return the summary of all of them.
+    """Run ``episodes`` episodes (resuming ``out``; ``retry_failed`` runs the episodes recorded
+    as failed again) and return the summary of all of them.
 
     ``workers=0`` steps ``n_envs`` envs in this process; ``workers > 0`` runs that many worker
     processes of ``n_envs`` envs each, restarting a worker that crashes or hangs past
@@ -471,4 +486,5 @@ def evaluate(
         episode_timeout=episode_timeout,
         progress=progress,
         ray_address=ray_address,
+        retry_failed=retry_failed,
     )[0]

@@ -41,6 +41,7 @@ from unrest.evaluation.evaluate import (
     ResultsFile,
     Setting,
     evaluate_files,
+    finished_episodes,
     freeze,
     run_policy,
 )
@@ -249,6 +250,7 @@ def run_benchmark(
     progress: bool = True,
     ray_address: str | None = None,
     scale: Scale = Scale(),
+    retry_failed: bool = False,
 ) -> dict[str, str]:
     if suite_name not in SUITES:
         raise ConfigError(f"unknown suite {suite_name!r}; suites: {', '.join(SUITES)}")
@@ -284,10 +286,17 @@ def run_benchmark(
         for name, seed, recipe in recipes
         for f in evaluation_files(suite, name, recipe, seed, out, env_kwargs)
     ]
-    evaluate_files(files, workers=workers, n_envs=1, progress=progress, ray_address=ray_address)
+    evaluate_files(
+        files,
+        workers=workers,
+        n_envs=1,
+        progress=progress,
+        ray_address=ray_address,
+        retry_failed=retry_failed,
+    )
     rows: list[dict[str, Any]] = []
-    for f in files:
-        rows += [json.loads(line) for line in f.out.read_text().splitlines() if line]
+    for f in files:  # the last row of an episode counts (a retried one supersedes its failure)
+        rows += [r for i, r in sorted(finished_episodes(f.out).items()) if i < f.episodes]
     return write_tables(suite, rows, out)
 
 

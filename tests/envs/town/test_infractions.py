@@ -133,3 +133,14 @@ def test_a_walker_stepping_into_the_standing_ego_is_not_its_collision(make_env) 
         libsumo.person.moveToXY("p_still", "", route.xs[1], route.ys[1], keepRoute=2)
         _, _, terminated, _, info = env.step(np.zeros(2, dtype=np.float32))
         assert not terminated and info["events"] == []
+
+
+def test_an_ego_standing_still_ends_blocked_when_sumo_teleports_it(make_env) -> None:
+    # SUMO teleports a vehicle standing still for --time-to-teleport (60 s) out of the
+    # simulation; the episode must end there as blocked, not fail on the vanished ego.
+    env = make_env(town="suburb", weather="WetSunset")
+    env.reset(seed=2025)
+    info = run_until_done(env, lambda: np.zeros(2, np.float32), limit=1200)
+    assert info["termination"] == "blocked"
+    assert {k: v for k, v in info["infractions"].items() if v} == {"blocked": 1}
+    assert 59.0 <= env.time <= 61.0 and info["route_completion"] < 5.0

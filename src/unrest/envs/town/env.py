@@ -515,11 +515,17 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self._move_pending = False
         self.time += DT
         self.stats.steps += 1
-        if self._traffic_on:
-            self._maintain_traffic()
-        self._perceive()
+        # SUMO teleports a vehicle that has stood still for --time-to-teleport (60 s, sooner
+        # than our blocked_time): the ego leaves the simulation, and the episode ends there,
+        # blocked, on the last perception.
+        if EGO in libsumo.simulation.getStartingTeleportIDList():
+            events = ["blocked"]
+        else:
+            if self._traffic_on:
+                self._maintain_traffic()
+            self._perceive()
+            events = self._infractions(prev_front)
         p = self.perception
-        events = self._infractions(prev_front)
 
         if p.s > self.stats.best_s + task.progress_epsilon:
             self.stats.best_s = p.s
@@ -527,7 +533,10 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         arrived = p.s >= route.length - 1.0
         if abs(p.lateral) > task.max_route_deviation:
             events.append("route_deviation")
-        if self.time - self.stats.last_progress_time > task.blocked_time:
+        if (
+            self.time - self.stats.last_progress_time > task.blocked_time
+            and "blocked" not in events
+        ):
             events.append("blocked")
         for e in events:
             self.stats.infractions[e] = self.stats.infractions.get(e, 0) + 1
