@@ -208,7 +208,7 @@ class BaselinePolicy:
         device: torch.device,
         method: str = "",
     ) -> None:
-        self.actor, self.norm, self.spec, self.n = actor, norm, action_spec, n_envs
+        self.actor, self.norm, self.spec, self.n = actor.eval(), norm, action_spec, n_envs
         self.device, self.method = device, method
         self.info: dict[str, np.ndarray] = {}
 

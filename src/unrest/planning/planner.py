@@ -113,6 +113,9 @@ class BatchPlanner:
             raise ValueError("an UNREST planner needs the truncated-return predictor")
         if method == "unrest" and config.guided and predictor is None:
             raise ValueError("guided planning needs an uncertainty predictor")
+        for model in (policy, truncated, uncertain_policy):
+            if model is not None:
+                model.eval()  # a planner only infers; ``inference`` then skips its mode walk
         self.method, self.policy, self.norm, self.spec = method, policy, norm, action_spec
         self.config, self.truncated, self.predictor = config, truncated, predictor
         self.uncertain_policy = uncertain_policy
