@@ -156,6 +156,10 @@ def test_choose_frame_steps_spans_the_uncertain_stretch() -> None:
     assert len(steps) == 5 and steps == sorted(steps)
     assert steps[0] < 20 and steps[-1] > 25
     assert report.choose_frame_steps(np.zeros(7, bool), np.zeros(7), 5) == [0, 2, 3, 4, 6]
+    # A short spike of larger u early on does not win over the long stretch.
+    uncertain[2] = True
+    u[2] = 9.0
+    assert report.choose_frame_steps(uncertain, u, 5) == steps
 
 
 def test_rollouts_with_rendered_frames(run_dir: Path, tmp_path: Path) -> None:

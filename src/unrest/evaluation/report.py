@@ -327,27 +327,28 @@ def rollout_trace(
 
 
 def choose_frame_steps(uncertain: np.ndarray, u: np.ndarray, n_frames: int = 5) -> list[int]:
-    """Timesteps for the strip of frames: spread over the uncertain stretch around the peak of u.
+    """Timesteps for the strip of frames: spread over the main uncertain stretch.
 
-    The stretch runs from the first to the last uncertain step of the run of uncertain steps
-    (gaps under 5 steps bridged) that holds the largest u, widened on each side by its length
-    and at least 3 ``n_frames`` steps (the lead-up matters); without one, the whole episode.
+    The stretch is the run of uncertain steps (gaps under 5 steps bridged) with the most
+    uncertain steps (ties: the larger peak of u), from its first to its last uncertain step,
+    widened on each side by its length and at least 3 ``n_frames`` steps (the lead-up
+    matters); without one, the whole episode.
     """
     t = len(u)
     if t == 0:
         return []
     uncertain = np.asarray(uncertain, dtype=bool)
+    u = np.asarray(u, dtype=np.float64)
     if uncertain.any():
-        bridged = uncertain_parts(uncertain, 5)
-        masked = np.where(uncertain, u, -np.inf)
-        peak = int(np.argmax(masked))
-        lo = peak
-        while lo > 0 and bridged[lo - 1]:
-            lo -= 1
-        hi = peak
-        while hi < t - 1 and bridged[hi + 1]:
-            hi += 1
-        hi = max(int(np.flatnonzero(uncertain[: hi + 1]).max()), peak)
+        starts, lengths = _runs(uncertain_parts(uncertain, 5))
+
+        def weight(run: int) -> tuple[int, float]:
+            span = slice(starts[run], starts[run] + lengths[run])
+            return int(uncertain[span].sum()), float(u[span][uncertain[span]].max())
+
+        best = max(range(len(starts)), key=weight)
+        lo = int(starts[best])
+        hi = lo + int(np.flatnonzero(uncertain[lo : lo + lengths[best]]).max())
         pad = max(hi - lo + 1, 3 * n_frames)
         lo, hi = max(0, lo - pad), min(t - 1, hi + pad)
     else:
