@@ -197,7 +197,7 @@ def describe_suite(suite: Suite) -> dict[str, Any]:
 
 
 def record_suite(out: Path, suite: Suite, seeds: Sequence[int]) -> None:
-    """Write ``out/suite.json``; refuse a directory that an other suite or scale made, so that
+    """Write ``out/suite.json``; refuse a directory that another suite or scale made, so that
     a resumed run never mixes results of two configurations."""
     described = describe_suite(suite)
     path = out / "suite.json"
@@ -209,7 +209,8 @@ def record_suite(out: Path, suite: Suite, seeds: Sequence[int]) -> None:
                 f"{out} holds results of another configuration ({', '.join(changed)} differ "
                 f"from {path}); give another --out, or the same suite and scale to resume"
             )
-        seeds = [*previous.get("seeds", []), *(s for s in seeds if s not in previous["seeds"])]
+        known = list(previous.get("seeds", []))
+        seeds = [*known, *(s for s in seeds if s not in known)]
     record = {
         **described,
         "seeds": list(seeds),
