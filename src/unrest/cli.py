@@ -457,11 +457,9 @@ def benchmark(
     quiet: QuietOpt = False,
 ) -> None:
     """Train every method, ablation and variant on the town dataset, evaluate each on the
-    training town and on the new town over seeds, and write the paper's tables.
-
-    --preset, --steps, --collect-episodes, --eval-episodes and --set scale a suite to the
-    machine; the results directory records them in suite.json and refuses to be resumed
-    with others."""
+    training town and on the new town over seeds, and write the paper's tables. --preset,
+    --steps, --collect-episodes, --eval-episodes and --set scale a suite to the machine; the
+    results directory records them in suite.json and refuses to be resumed with others."""
     from unrest.pipeline.benchmark import Scale, run_benchmark
 
     seed_list = [int(s) for s in seeds.split(",") if s.strip()]
