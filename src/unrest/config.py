@@ -119,8 +119,10 @@ class SegmentationConfig:
     )
     eps: float = option(3.0, "threshold on u_t: uncertain when u_t > eps", ge=0.0)
     eps_quantile: float = option(
-        -1.0,
-        "if in (0, 1): set eps to this quantile of the dataset's u_t instead of the value of eps",
+        0.95,
+        "if in (0, 1): eps is this quantile of u_t over the labelled steps (t > 0), the default "
+        "in every preset; -1 uses the value of eps (the paper's 3.0 was tuned on the authors' "
+        "inflated KL and flags almost nothing on the correct one, docs/method.md)",
         le=1.0,
     )
     min_uncertain: int = option(20, "c: an uncertain part ends after c - 1 certain steps", ge=1)
@@ -159,6 +161,15 @@ class PolicyConfig:
         "(variant; the advantage is R_t minus model S's mean)",
     )
     advantage_beta: float = option(1.0, "temperature beta of the advantage weights", gt=0.0)
+    global_return: Literal["episode", "window"] = option(
+        "episode",
+        "what the global-return one-hot encodes: 'episode', the return-to-go R_t (the paper's "
+        "words), or 'window', the sum of the next global_return_window rewards (the authors' "
+        "code)",
+    )
+    global_return_window: int = option(
+        100, "rewards summed by the 'window' global return (steps)", ge=1
+    )
 
 
 @dataclass(frozen=True)
@@ -168,6 +179,13 @@ class TruncatedReturnConfig:
     gpt: GPTConfig = option(GPTConfig(), "trunk of the truncated-return predictor")
     train: TrainConfig = option(TrainConfig(), "optimisation of the predictor")
     context: int = option(10, "timesteps per training window", ge=1)
+    targets: Literal["segments", "windows"] = option(
+        "segments",
+        "what R^h_phi learns: 'segments', the certain steps' own (h_t, R^h_t) labels, the "
+        "conditions the policy was trained on; 'windows', the next h rewards for random h in "
+        "1..H, which may hold an uncertain step whose lucky outcome the eta quantile then asks "
+        "for",
+    )
 
 
 @dataclass(frozen=True)
@@ -196,19 +214,35 @@ class PlannerConfig:
     """Uncertainty-guided planning, Algorithm 1."""
 
     max_history: int = option(5, "past timesteps kept in the policy's context", ge=0)
+    reset_span: Literal["data", "horizon"] = option(
+        "data",
+        "h_t at a span reset: 'data', the longest span that a tenth of the training's certain "
+        "chunks reach (capped by H), so the policy is asked a span it was trained on; "
+        "'horizon', H as Algorithm 1 writes it (never seen when certain parts are short)",
+    )
     eta: float = option(0.7, "upper quantile of the predicted truncated return", gt=0.0, le=1.0)
     guided: bool = option(
         True, "test-time uncertainty (off: the w/o-guided-planning ablation, never a dummy token)"
     )
     target_return: float | None = option(
-        None, "global target R_1; None: the highest episode return in the data"
+        None,
+        "global target R_1 of DT's return-to-go, counted down by the rewards; None: the highest "
+        "episode return in the data. Set, it also drives UNREST's global-return one-hot",
     )
+    global_target: Literal["quantile", "countdown"] = option(
+        "quantile",
+        "UNREST's global-return one-hot at test time: 'quantile', the global_quantile of the "
+        "training data's global returns at the same timestep (where training data is dense); "
+        "'countdown', the DT convention (target_return or the highest episode return, lowered "
+        "by each reward; episode definition only)",
+    )
+    global_quantile: float = option(0.5, "quantile of the 'quantile' global target", ge=0.0, le=1.0)
     hold_uncertain: int = option(
-        1,
-        "steps the dummy token is kept once the predictor flags a state: 1 is Algorithm 1 "
-        "(every state on its own); c mirrors training, whose uncertain parts last at least c "
-        "steps",
-        ge=1,
+        0,
+        "steps the dummy token is kept once the predictor flags a state: 0 is the run's c "
+        "(segmentation.min_uncertain), as training's uncertain parts last at least c steps; "
+        "1 is Algorithm 1 (every state on its own)",
+        ge=0,
     )
     deterministic: bool = option(
         True,

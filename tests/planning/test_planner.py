@@ -30,6 +30,9 @@ NORM = NormStats(
 )
 
 
+ALGORITHM_1 = {"hold_uncertain": 1, "reset_span": "horizon", "global_target": "countdown"}
+
+
 class ScriptedPredictor:
     """Uncertain flags from a script, one row per ``act`` call (``uncertain`` advances it)."""
 
@@ -116,7 +119,8 @@ def make_planner(
     discrete: bool = False,
     **config,
 ) -> BatchPlanner:
-    cfg = replace(PlannerConfig(max_history=3, eta=0.7), **config)
+    # Algorithm 1 as the paper writes it; the tests of our deviations set them explicitly.
+    cfg = replace(PlannerConfig(max_history=3, eta=0.7, **ALGORITHM_1), **config)
     return BatchPlanner(
         method,
         make_policy({"unrest": "segmented", "dt": "return_to_go", "bc": "none"}[method], discrete),
@@ -463,7 +467,7 @@ def test_high_eta_gives_finite_actions() -> None:
 
 def test_separate_uncertain_policy_acts_only_at_uncertain_steps() -> None:
     flags = [[False, True], [True, False], [False, False], [True, True]]
-    cfg = PlannerConfig(max_history=3)
+    cfg = PlannerConfig(max_history=3, **ALGORITHM_1)
     main, bc = make_policy("segmented"), make_policy("none", seed=3)
     with torch.no_grad():  # two policies with constant, distinguishable actions
         for model, value in ((main, 0.5), (bc, -0.5)):

@@ -73,6 +73,13 @@ class PackedDataset:
         """[N] float64: discounted return-to-go of every step."""
         return np.concatenate([returns_to_go(r, discount) for r in self.per_episode(self.rewards)])
 
+    def window_returns(self, window: int) -> np.ndarray:
+        """[N] float64: the sum of the next ``window`` rewards of every step, cut at its
+        episode's end (the authors' "return" with window = 100)."""
+        cumsum = np.concatenate([[0.0], np.cumsum(self.rewards, dtype=np.float64)])
+        t = np.arange(self.n_steps)
+        return cumsum[np.minimum(t + window, self.episode_end)] - cumsum[t]
+
 
 def scale_actions(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """Map Box actions from [low, high] to [-1, 1] (the range of the tanh head)."""
@@ -142,6 +149,27 @@ def history_index(packed: PackedDataset, context: int) -> tuple[WindowIndex, np.
     t = np.arange(packed.n_steps, dtype=np.int64)
     starts = np.maximum(packed.episode_start, t - context + 1)
     return window_index(packed, starts, context), t - starts
+
+
+QUANTILE_LEVELS = np.linspace(0.0, 1.0, 21)
+
+
+def timestep_quantiles(values: np.ndarray, timestep: np.ndarray) -> np.ndarray:
+    """[T_max + 1, 21] table: the quantiles (levels 0, 0.05, ..., 1) of ``values`` [N] over the
+    steps at each timestep 0..T_max; a timestep few episodes reach pools with the ones before
+    it until at least 10 steps (or all that remain) are in its row."""
+    order = np.argsort(timestep, kind="stable")
+    t_sorted, v_sorted = timestep[order], values[order]
+    t_max = int(timestep.max())
+    starts = np.searchsorted(t_sorted, np.arange(t_max + 1), side="left")
+    ends = np.searchsorted(t_sorted, np.arange(t_max + 1), side="right")
+    table = np.empty((t_max + 1, QUANTILE_LEVELS.size), dtype=np.float64)
+    for t in range(t_max + 1):
+        lo = starts[t]
+        while ends[t] - lo < 10 and lo > 0:
+            lo = starts[t_sorted[lo - 1]]
+        table[t] = np.quantile(v_sorted[lo : ends[t]], QUANTILE_LEVELS)
+    return table
 
 
 def gather(values: np.ndarray, windows: WindowIndex) -> np.ndarray:

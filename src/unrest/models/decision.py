@@ -2,11 +2,20 @@
 
 Tokens per timestep, by ``condition``:
 
-* ``segmented`` (UNREST): ``(x_R, x_s, x_a)`` with ``x_R = f_R(R^h_t) + f_h(h_t)`` in certain
-  parts and the dummy ``f_h(0)`` in uncertain ones; with ``span_as_token`` the span gets its
-  own token, ``(f_h(h_t), f_R(R^h_t), x_s, x_a)``; without the span embedding, ``f_h`` shrinks
+* ``segmented`` (UNREST): ``(x_R, x_s, x_a)`` with ``x_R = f_R(z_t) + f_h(h_t)`` in certain
+  parts and the dummy ``f_h(0)`` in uncertain ones, where ``z_t`` is R^h_t standardised by the
+  mean and std of the training's R^h at the same span h (``span_return_mean/std``); with
+  ``span_as_token`` the span gets its own token, ``(f_h(h_t), f_R(z_t), x_s, x_a)``; without the span embedding, ``f_h`` shrinks
   to two entries (certain / dummy).
-* ``return_to_go`` (DT): ``(f_R(R_t), x_s, x_a)`` with the global return-to-go.
+* ``return_to_go`` (DT): ``(f_R(R_t / return_scale), x_s, x_a)`` with the global return-to-go.
+
+Why R^h gets its own statistics per span (deviation from one shared ``return_scale``, which
+our first version used for both conditions): a span holds at most H rewards, so divided by
+a typical episode return it enters as ~0.07 and its variation at a given h as ~0.02, against
+~0.4 for DT's R_t; the policy then ignores it or reads it as a step function of h. The
+authors z-score R^h over their training windows; per span length goes one step further,
+because R^h's mean grows with h, so a pooled z-score still leaves the part that ranks actions
+at a given h small next to the part between spans that f_h already carries.
 * ``none`` (BC): ``(x_s, x_a)``.
 
 The action is read at the token of s_t. UNREST optionally concatenates a one-hot of the
@@ -49,7 +58,12 @@ class DecisionSpec:
     return_bins: int = 50
     global_return_low: float = 0.0  # range of the global-return one-hot, raw units
     global_return_high: float = 1.0
-    return_scale: float = 1.0  # conditioning returns are divided by this
+    return_scale: float = 1.0  # DT's R_t (and R^h without span statistics) is divided by this
+    # Per span h in 0..H: mean and std of the training's R^h at that span (empty: return_scale).
+    span_return_mean: tuple[float, ...] = ()
+    span_return_std: tuple[float, ...] = ()
+    dummy_trained: bool = True  # training held dummy tokens (uncertain parts); else never feed one
+    reset_span: int = 0  # the span a tenth of the training's certain chunks reach (0: unknown)
 
     @property
     def tokens_per_step(self) -> int:
@@ -59,6 +73,9 @@ class DecisionSpec:
 
 
 class DecisionTransformer(nn.Module):
+    span_mean: torch.Tensor  # [H + 1] buffers, present when the spec has span statistics
+    span_std: torch.Tensor
+
     def __init__(self, spec: DecisionSpec) -> None:
         super().__init__()
         self.spec = spec
@@ -70,6 +87,14 @@ class DecisionTransformer(nn.Module):
         if spec.condition == "segmented":
             n_span_ids = spec.horizon + 1 if spec.use_span_embedding else 2
             self.embed_span = MemberEmbedding(1, n_span_ids, d)
+        if spec.span_return_mean:
+            if not len(spec.span_return_mean) == len(spec.span_return_std) == spec.horizon + 1:
+                raise ValueError("span return statistics need one entry per span 0..H")
+            mean = torch.tensor(spec.span_return_mean, dtype=torch.float32)
+            std = torch.tensor(spec.span_return_std, dtype=torch.float32)
+            # Data, not weights: rebuilt from the spec, so checkpoints keep their tensors.
+            self.register_buffer("span_mean", mean, persistent=False)
+            self.register_buffer("span_std", std, persistent=False)
         self.gpt = GPT(spec.gpt, 1, max_tokens=spec.tokens_per_step * spec.context)
         head_in = d + (spec.return_bins if spec.use_global_return else 0)
         self.head_norm = nn.LayerNorm(head_in)
@@ -82,6 +107,17 @@ class DecisionTransformer(nn.Module):
         bins = ((global_returns - s.global_return_low) / width * s.return_bins).floor()
         bins = bins.clamp(0, s.return_bins - 1).long()
         return F.one_hot(bins, s.return_bins).to(global_returns.dtype)
+
+    def normalize_condition(
+        self,
+        returns: torch.Tensor,  # [B, T] raw R^h_t or R_t
+        spans: torch.Tensor | None,  # [B, T] int64 h_t (segmented)
+    ) -> torch.Tensor:
+        """The number the return embedding reads: R^h standardised per span, R_t scaled."""
+        if self.spec.condition == "segmented" and self.spec.span_return_mean:
+            assert spans is not None
+            return (returns - self.span_mean[spans]) / self.span_std[spans]
+        return returns / self.spec.return_scale
 
     def forward(
         self,
@@ -102,10 +138,13 @@ class DecisionTransformer(nn.Module):
         if s.condition != "none":
             if returns is None:
                 raise ValueError(f"condition {s.condition!r} needs returns")
-            xr = self.embed_return((returns / s.return_scale).unsqueeze(-1), shared=True)
+            if s.condition == "segmented" and spans is None:
+                raise ValueError("the segmented condition needs spans")
+            xr = self.embed_return(
+                self.normalize_condition(returns, spans).unsqueeze(-1), shared=True
+            )
             if s.condition == "segmented":
-                if spans is None:
-                    raise ValueError("the segmented condition needs spans")
+                assert spans is not None
                 certain = (spans > 0).unsqueeze(-1).to(xr.dtype)
                 span_ids = spans if s.use_span_embedding else (spans > 0).long()
                 xh = self.embed_span(span_ids)

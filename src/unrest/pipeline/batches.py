@@ -15,7 +15,8 @@ class StepLabels:
     """Per-step training labels over the flat index, beyond what ``PackedDataset`` holds."""
 
     discounted_return: np.ndarray  # [N] R_t with the return models' discount
-    global_return: np.ndarray  # [N] R_t, discount 1 (DT's condition, UNREST's one-hot)
+    global_return: np.ndarray  # [N] R_t, discount 1 (DT's condition)
+    global_condition: np.ndarray  # [N] what UNREST's global-return one-hot encodes
     span: np.ndarray | None = None  # [N] int64 h_t, 0 in uncertain parts
     truncated_return: np.ndarray | None = None  # [N] R^h_t
     step_weight: np.ndarray | None = None  # [N] loss weight of each step (variants)

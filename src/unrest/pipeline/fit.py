@@ -25,9 +25,9 @@ import numpy as np
 import torch
 
 from unrest.baselines import fit_baseline
-from unrest.config import FitConfig, to_dict
+from unrest.config import FitConfig, PolicyConfig, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
-from unrest.data.windows import PackedDataset, pack
+from unrest.data.windows import PackedDataset, pack, timestep_quantiles
 from unrest.engine.checkpoint import (
     atomic_write_bytes,
     atomic_write_json,
@@ -52,7 +52,12 @@ from unrest.uncertainty.predictors import (
     KDTreePredictor,
     NetworkPredictor,
 )
-from unrest.uncertainty.segment import fixed_horizon_episode, segment_episode
+from unrest.uncertainty.segment import (
+    fixed_horizon_episode,
+    segment_episode,
+    span_statistics,
+    typical_reset_span,
+)
 
 log = logging.getLogger("unrest")
 
@@ -134,7 +139,9 @@ def stage_config(config: FitConfig, stage: str) -> dict[str, Any]:
         "policy": ["returns", "segmentation", "policy"]
         if config.method == "unrest"
         else ["policy"],
-        "truncated": ["truncated", "segmentation"],
+        "truncated": ["truncated", "segmentation"]
+        if config.truncated.targets == "windows"
+        else ["returns", "truncated", "segmentation"],
         "predictor": ["returns", "segmentation", "predictor"],
         "baseline": [str(config.method)],
     }[stage]
@@ -270,10 +277,16 @@ def stage_uncertainty(ctx: FitContext) -> dict[str, Any]:
     seconds = time.perf_counter() - t0
     if not np.all(np.isfinite(labels.u)):
         raise FloatingPointError("u_t is not finite for some steps; the return models diverged")
-    eps = resolve_threshold(labels.u, seg.eps, seg.eps_quantile)
-    segmentation = segment_dataset(ctx.packed, labels.u, eps, ctx.config)
+    # At t = 0 model A has seen only its start token, so the KL compares "no history" with s_0
+    # and would open an uncertain part at the start of every episode; the authors never label
+    # an empty-history step, so neither do we (u = 0 there, and eps ignores those steps).
+    labelled = ctx.packed.timestep > 0
+    u = np.where(labelled, labels.u, 0.0)
+    eps = resolve_threshold(u[labelled] if labelled.any() else u, seg.eps, seg.eps_quantile)
+    segmentation = segment_dataset(ctx.packed, u, eps, ctx.config)
     arrays = {
-        "u": labels.u,
+        "u": u,
+        "labelled": labelled,
         "mean_a": labels.mean_a,
         "var_a": labels.var_a,
         "mean_s": labels.mean_s,
@@ -283,14 +296,22 @@ def stage_uncertainty(ctx: FitContext) -> dict[str, Any]:
         **segmentation,
     }
     save_npz(directory / "labels.npz", arrays)
-    uncertain = segmentation["in_uncertain_part"]
-    return {
+    share = float(segmentation["in_uncertain_part"].mean())
+    summary = {
         "eps": eps,
-        "u_quantiles": {str(q): float(np.quantile(labels.u, q)) for q in (0.5, 0.9, 0.95, 0.99)},
+        "u_quantiles": {str(q): float(np.quantile(u, q)) for q in (0.5, 0.9, 0.95, 0.99)},
         "share_uncertain_steps": float(segmentation["uncertain_step"].mean()),
-        "share_in_uncertain_parts": float(uncertain.mean()),
+        "share_in_uncertain_parts": share,
         "timesteps_per_second": ctx.packed.n_steps / max(seconds, 1e-9),
     }
+    if seg.mode == "uncertainty" and not 0.01 <= share <= 0.5:
+        summary["warning"] = (
+            f"{100 * share:.2g}% of steps are in uncertain parts (eps = {eps:.3g}); outside "
+            "1-50% the policy barely sees one of its two conditions: check the u distribution "
+            "(unrest diagnose) and segmentation.eps_quantile"
+        )
+        log.warning("stage uncertainty: %s", summary["warning"])
+    return summary
 
 
 def segment_dataset(
@@ -336,8 +357,18 @@ def policy_condition(method: str) -> Condition:
     return {"unrest": "segmented", "dt": "return_to_go", "bc": "none"}[method]  # type: ignore[return-value]
 
 
-def decision_spec(ctx: FitContext, condition: Condition, data_doc: dict[str, Any]) -> DecisionSpec:
-    p = ctx.config.policy
+def decision_spec(ctx: FitContext, condition: Condition, labels: StepLabels) -> DecisionSpec:
+    p, horizon = ctx.config.policy, ctx.config.segmentation.horizon
+    segmented: dict[str, Any] = {}
+    if condition == "segmented":
+        assert labels.span is not None and labels.truncated_return is not None
+        mean, std = span_statistics(labels.span, labels.truncated_return, horizon)
+        segmented = {
+            "span_return_mean": tuple(float(v) for v in mean),
+            "span_return_std": tuple(float(v) for v in std),
+            "dummy_trained": bool((labels.span == 0).any()),
+            "reset_span": typical_reset_span(labels.span, horizon),
+        }
     return DecisionSpec(
         obs_dim=ctx.dataset.obs_dim,
         act_dim=ctx.dataset.action_spec.model_dim,
@@ -345,25 +376,33 @@ def decision_spec(ctx: FitContext, condition: Condition, data_doc: dict[str, Any
         context=p.context,
         condition=condition,
         gpt=p.gpt,
-        horizon=ctx.config.segmentation.horizon,
+        horizon=horizon,
         use_span_embedding=p.use_span_embedding,
         span_as_token=p.span_as_token,
         use_global_return=p.use_global_return and condition == "segmented",
         return_bins=p.return_bins,
-        global_return_low=data_doc["global_return_low"],
-        global_return_high=data_doc["global_return_high"],
+        global_return_low=float(labels.global_condition.min()),
+        global_return_high=float(labels.global_condition.max()),
         return_scale=ctx.packed.norm.return_scale,
+        **segmented,
     )
+
+
+def global_condition(packed: PackedDataset, policy: PolicyConfig) -> np.ndarray:
+    """[N] the global return UNREST's one-hot encodes, by ``policy.global_return``."""
+    if policy.global_return == "window":
+        return packed.window_returns(policy.global_return_window)
+    return packed.returns(1.0)
 
 
 def step_labels(ctx: FitContext) -> StepLabels:
     global_return = ctx.packed.returns(1.0)
     discounted = ctx.packed.returns(ctx.config.returns.discount)
+    p = ctx.config.policy
     if ctx.config.method != "unrest":
-        return StepLabels(discounted_return=discounted, global_return=global_return)
+        return StepLabels(discounted, global_return, global_return)
     labels = load_npz(ctx.stage_dir("uncertainty") / "labels.npz")
     weight = None
-    p = ctx.config.policy
     if p.uncertain_weighting == "advantage":
         # Advantage-reweighted BC in uncertain parts (paper Tables 8-9): A_t = R_t - E[R_t|s_t]
         # with model S's mean as the baseline; weights exp(A / beta), normalised and clipped.
@@ -373,6 +412,7 @@ def step_labels(ctx: FitContext) -> StepLabels:
     return StepLabels(
         discounted_return=discounted,
         global_return=global_return,
+        global_condition=global_condition(ctx.packed, p),
         span=labels["span"].astype(np.int64),
         truncated_return=labels["truncated_return"],
         step_weight=weight,
@@ -413,7 +453,7 @@ def train_decision_model(
             )
         if spec.use_global_return:
             kwargs["global_returns"] = to_tensor(
-                labels.global_return[w.index].astype(np.float32), ctx.device
+                labels.global_condition[w.index].astype(np.float32), ctx.device
             )
         pred = model(batch["states"], batch["actions"], **kwargs)
         targets = to_tensor(packed.action_targets[w.index], ctx.device)
@@ -437,10 +477,16 @@ def train_decision_model(
     return {"steps": result.steps, "final_loss": result.final_loss, "seconds": result.seconds}
 
 
+GLOBAL_TARGETS = "global_targets.npz"
+
+
 def stage_policy(ctx: FitContext) -> dict[str, Any]:
-    data_doc, _, _ = read_data_document(ctx.run_dir)
     labels = step_labels(ctx)
-    spec = decision_spec(ctx, policy_condition(ctx.config.method), data_doc)
+    spec = decision_spec(ctx, policy_condition(ctx.config.method), labels)
+    if spec.use_global_return:
+        # Where training data is dense at each timestep: the planner's default one-hot target.
+        table = timestep_quantiles(labels.global_condition, ctx.packed.timestep)
+        save_npz(ctx.stage_dir("policy") / GLOBAL_TARGETS, {"quantiles": table})
     summary = {"policy": train_decision_model(ctx, spec, labels, "policy")}
     if ctx.config.method == "unrest" and ctx.config.policy.uncertain_policy == "separate_bc":
         bc_spec = replace(spec, condition="none", use_global_return=False)
@@ -463,14 +509,29 @@ def load_decision_model(directory: Path, name: str, device: torch.device) -> Dec
 
 
 def stage_truncated(ctx: FitContext) -> dict[str, Any]:
+    """R^h_phi. With ``targets = "segments"`` (default) it learns p(R^h_t | tau, s_t, h_t) on the
+    certain steps' own labels, the very conditions the policy was trained on, so the eta
+    quantile the planner asks for at a reset is one certain chunks of that span reached. With
+    ``"windows"`` (our first version) it learns the next h rewards for random h; a window that
+    crosses an uncertain step holds its lottery, and the eta upper quantile then asks the
+    policy for the lucky outcome (deviation note in docs/method.md)."""
     cfg, horizon = ctx.config.truncated, ctx.config.segmentation.horizon
     directory = ctx.stage_dir("truncated")
     packed = ctx.packed
-    probe_rng = np.random.default_rng([ctx.config.seed, 13])
-    probe_idx = probe_rng.integers(0, packed.n_steps, size=min(50_000, 10 * packed.n_steps))
-    probe = truncated_targets(
-        packed, probe_idx, probe_rng.integers(1, horizon + 1, size=probe_idx.size)
-    )
+    segments = cfg.targets == "segments"
+    if segments:
+        labels = load_npz(ctx.stage_dir("uncertainty") / "labels.npz")
+        span_labels = labels["span"].astype(np.int64)
+        return_labels = labels["truncated_return"].astype(np.float32)
+        if not (span_labels > 0).any():
+            raise RunDirError("no certain step to train the truncated-return predictor on")
+        probe = return_labels[span_labels > 0].astype(np.float64)
+    else:
+        probe_rng = np.random.default_rng([ctx.config.seed, 13])
+        probe_idx = probe_rng.integers(0, packed.n_steps, size=min(50_000, 10 * packed.n_steps))
+        probe = truncated_targets(
+            packed, probe_idx, probe_rng.integers(1, horizon + 1, size=probe_idx.size)
+        )
     spec = ReturnModelSpec(
         obs_dim=ctx.dataset.obs_dim,
         act_dim=ctx.dataset.action_spec.model_dim,
@@ -490,13 +551,20 @@ def stage_truncated(ctx: FitContext) -> dict[str, Any]:
     def loss_fn(rng: np.random.Generator) -> torch.Tensor:
         w = random_windows(packed, rng, cfg.train.batch_size, cfg.context)
         batch = window_tensors(packed, w, ctx.device)
-        spans = rng.integers(1, horizon + 1, size=w.index.shape)
-        y = truncated_targets(packed, w.index, spans).astype(np.float32)
+        mask = batch["mask"]
+        if segments:
+            spans = span_labels[w.index]
+            y = return_labels[w.index]
+            mask = mask * to_tensor((spans > 0).astype(np.float32), ctx.device)
+            spans = np.maximum(spans, 1)  # uncertain steps are masked out; any valid id
+        else:
+            spans = rng.integers(1, horizon + 1, size=w.index.shape)
+            y = truncated_targets(packed, w.index, spans).astype(np.float32)
         return model.loss(
             batch["states"],
             batch["actions"],
             to_tensor(y, ctx.device),
-            batch["mask"][None],
+            mask[None],
             spans=to_tensor(spans, ctx.device),
         )
 

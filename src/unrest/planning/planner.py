@@ -12,12 +12,24 @@ Per environment and step t, given the reward r_{t-1} of the previous action:
 
 DT runs use step 1 only (the global return-to-go is its condition); BC runs none. The same
 ``reset`` / ``act`` interface serves all three, so evaluation has one code path.
+
+Where we differ from Algorithm 1 as written, so that every condition the policy reads at test
+time is one it was trained on (each a ``PlannerConfig`` option; docs/method.md):
+
+* step 2 resets to the span that a tenth of the training's certain chunks reach, not to H,
+  when the data's certain parts are shorter than H (``reset_span``);
+* step 3 keeps the dummy token c steps after a flagged state, as the training's uncertain
+  parts do (``hold_uncertain``; 1 is Algorithm 1);
+* the global-return one-hot reads the median of the data's global returns at the same
+  timestep, not R_t counted down from the highest episode return, which sits in bins that
+  hold one or two training episodes (``global_target``);
+* a policy trained without dummy tokens (fixed-horizon segmentation) is never fed one.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +46,11 @@ from unrest.engine.trainer import inference, resolve_device
 from unrest.models.decision import DecisionTransformer
 from unrest.models.return_model import ReturnTransformer
 from unrest.pipeline.fit import (
+    GLOBAL_TARGETS,
     STAGES,
     RunDirError,
     load_decision_model,
+    load_npz,
     load_return_model,
     read_data_document,
 )
@@ -108,11 +122,27 @@ class BatchPlanner:
         truncated: ReturnTransformer | None = None,
         predictor: UncertaintyPredictor | None = None,
         uncertain_policy: DecisionTransformer | None = None,
+        global_targets: np.ndarray | None = None,
+        min_uncertain: int = 1,
     ) -> None:
+        """``global_targets`` [T, 21]: quantiles of the data's global returns per timestep (the
+        one-hot's ``quantile`` target); ``min_uncertain``: the run's c (``hold_uncertain=0``)."""
         if method == "unrest" and truncated is None:
             raise ValueError("an UNREST planner needs the truncated-return predictor")
         if method == "unrest" and config.guided and predictor is None:
             raise ValueError("guided planning needs an uncertainty predictor")
+        if method == "unrest" and config.guided and not policy.spec.dummy_trained:
+            raise ValueError(
+                "this policy was trained without dummy tokens (fixed-horizon segmentation, or no "
+                "uncertain step in its data), so guided planning would feed it an embedding it "
+                "never learned; run it with guided=false"
+            )
+        if (
+            policy.spec.use_global_return
+            and config.global_target == "quantile"
+            and global_targets is None
+        ):
+            raise ValueError("the 'quantile' global target needs the data's global-return table")
         for model in (policy, truncated, uncertain_policy):
             if model is not None:
                 model.eval()  # a planner only infers; ``inference`` then skips its mode walk
@@ -123,6 +153,18 @@ class BatchPlanner:
         self.device = next(policy.parameters()).device
         self.default_target = default_target
         self.z_eta = normal_quantile(config.eta)
+        self.reset_span = (
+            min(policy.spec.reset_span, self.horizon)
+            if config.reset_span == "data" and policy.spec.reset_span > 0
+            else self.horizon
+        )
+        self.hold = config.hold_uncertain or min_uncertain
+        self._quantile_target: np.ndarray | None = None  # [T] the one-hot's target per timestep
+        if global_targets is not None:
+            levels = np.linspace(0.0, 1.0, global_targets.shape[1])
+            self._quantile_target = np.array(
+                [np.interp(config.global_quantile, levels, row) for row in global_targets]
+            )
         self._sampler = np.random.default_rng(config.sample_seed)
         self.n = n_envs
         capacity = config.max_history + 1
@@ -134,6 +176,7 @@ class BatchPlanner:
         self.span_target = np.zeros(n_envs, np.float64)
         self.was_uncertain = np.zeros(n_envs, bool)
         self.hold_left = np.zeros(n_envs, np.int64)
+        self.countdown = np.zeros(n_envs, bool)  # the one-hot follows the counted-down R_t
         self.info: dict[str, np.ndarray] = {}
         self.reset()
 
@@ -146,6 +189,7 @@ class BatchPlanner:
         self.history.clear(rows)
         self.t[rows] = 0
         self.global_target[rows] = self.default_target if target is None else target
+        self.countdown[rows] = target is not None or self.config.global_target == "countdown"
         self.span[rows] = 0
         self.span_target[rows] = 0.0
         self.was_uncertain[rows] = False
@@ -165,11 +209,11 @@ class BatchPlanner:
         return torch.from_numpy(np.ascontiguousarray(arr[rows, columns])).to(self.device)
 
     def _predict_span_return(self) -> np.ndarray:
-        """eta upper quantile of R^h_phi(tau, H, s_t) for every row: [N]."""
+        """eta upper quantile of R^h_phi(tau, h_reset, s_t) for every row: [N]."""
         assert self.truncated is not None
         cols, read = self._window(self.truncated.spec.context)
         h = self.history
-        spans = torch.full(cols.shape, self.horizon, dtype=torch.int64, device=self.device)
+        spans = torch.full(cols.shape, self.reset_span, dtype=torch.int64, device=self.device)
         with inference(self.truncated):
             mean, var = self.truncated.predict(
                 self._rows(h.states, cols),
@@ -204,6 +248,10 @@ class BatchPlanner:
         states = self.norm.normalize(obs)
         first = self.t == 0
         self.global_target = np.where(first, self.global_target, self.global_target - rewards)
+        one_hot_target = self.global_target
+        if self._quantile_target is not None:
+            from_table = self._quantile_target[np.minimum(self.t, len(self._quantile_target) - 1)]
+            one_hot_target = np.where(self.countdown, self.global_target, from_table)
         uncertain = np.zeros(self.n, bool)
         score = np.zeros(self.n)
         if self.method == "unrest":
@@ -211,16 +259,17 @@ class BatchPlanner:
                 assert self.predictor is not None
                 score = self.predictor.score(states)
                 flagged = self.predictor.uncertain(states)
-                # A flagged state keeps the dummy token for hold_uncertain steps (1: itself).
+                # A flagged state keeps the dummy token for `hold` steps (1: itself), as an
+                # uncertain part of the training lasts until c - 1 certain steps followed it.
                 self.hold_left = np.maximum(self.hold_left - 1, 0)
-                self.hold_left[flagged] = self.config.hold_uncertain
+                self.hold_left[flagged] = self.hold
                 uncertain = self.hold_left > 0
             reset = first | (self.span == 1) | self.was_uncertain
-            counted_down = np.where(reset, self.horizon, self.span - 1)
+            counted_down = np.where(reset, self.reset_span, self.span - 1)
             countdown_target = self.span_target - rewards
             # The predictor reads (tau, s_t): push s_t first, then fill in the condition.
             pos = self.history.push(
-                states, np.zeros(self.n, np.float32), np.zeros(self.n, np.int64), self.global_target
+                states, np.zeros(self.n, np.float32), np.zeros(self.n, np.int64), one_hot_target
             )
             # R^h of a row that is uncertain now is never used (the dummy token replaces it
             # and the next step resets), so the predictor runs only where it matters.
@@ -265,6 +314,7 @@ class BatchPlanner:
             if self.method == "unrest"
             else np.full(self.n, np.nan),
             "global_target": self.global_target.copy(),
+            "global_condition": np.asarray(one_hot_target, dtype=np.float64).copy(),
         }
         self.t += 1
         return action
@@ -313,6 +363,15 @@ def load_batch_planner(
     dev = resolve_device(device)
     policy = load_decision_model(run / "policy", "policy", dev)
     truncated = predictor = uncertain_policy = None
+    table_path = run / "policy" / GLOBAL_TARGETS
+    global_targets = load_npz(table_path)["quantiles"] if table_path.is_file() else None
+    if config.policy.global_return == "window" and planner_cfg.global_target == "countdown":
+        raise ValueError(
+            "global_target='countdown' counts an episode return down; this run's one-hot encodes "
+            "window returns (policy.global_return=window): use global_target='quantile'"
+        )
+    if policy.spec.use_global_return and global_targets is None:
+        planner_cfg = replace(planner_cfg, global_target="countdown")  # a run from before it
     if config.method == "unrest":
         truncated = load_return_model(run / "truncated", "truncated", dev)
         if planner_cfg.guided:
@@ -330,6 +389,8 @@ def load_batch_planner(
         truncated=truncated,
         predictor=predictor,
         uncertain_policy=uncertain_policy,
+        global_targets=global_targets,
+        min_uncertain=config.segmentation.min_uncertain,
     )
 
 

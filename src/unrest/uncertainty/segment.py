@@ -90,3 +90,49 @@ def fixed_horizon_episode(rewards: np.ndarray, horizon: int) -> Segmentation:
     none = np.zeros(t, dtype=bool)
     span = spans_from_parts(none, horizon)
     return Segmentation(none, none, span, truncated_returns(rewards, span))
+
+
+def span_statistics(
+    span: np.ndarray, truncated_return: np.ndarray, horizon: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std [H + 1] of R^h over the certain steps at each span h (index 0: the dummy,
+    mean 0, std 1), for the policy to standardise R^h per span.
+
+    A span no step has borrows the statistics of the nearest span that has some; every std is
+    at least a tenth of the pooled std of R^h, so that a span whose R^h barely varies (one
+    outcome in the data) does not blow a small test-time difference up.
+    """
+    span = np.asarray(span, dtype=np.int64)
+    values = np.asarray(truncated_return, dtype=np.float64)
+    certain = span > 0
+    mean, std = np.zeros(horizon + 1), np.ones(horizon + 1)
+    if not certain.any():
+        return mean, std
+    floor = max(0.1 * float(values[certain].std()), 1e-6)
+    count = np.bincount(span[certain], minlength=horizon + 1).astype(np.float64)
+    total = np.bincount(span[certain], weights=values[certain], minlength=horizon + 1)
+    square = np.bincount(span[certain], weights=values[certain] ** 2, minlength=horizon + 1)
+    seen = np.flatnonzero(count[1:] > 0) + 1
+    m = total[seen] / count[seen]
+    s = np.sqrt(np.maximum(square[seen] / count[seen] - m**2, 0.0))
+    # Every span 1..H takes the statistics of its nearest seen span (ties: the shorter one).
+    h = np.arange(1, horizon + 1)
+    nearest = np.abs(h[:, None] - seen[None, :]).argmin(axis=1)
+    mean[1:], std[1:] = m[nearest], np.maximum(s[nearest], floor)
+    return mean, std
+
+
+def typical_reset_span(span: np.ndarray, horizon: int, share: float = 0.1) -> int:
+    """The longest span that ``share`` of the certain chunks reach (0 if there is none).
+
+    A chunk starts where the countdown does not continue the previous step's (h_t != h_{t-1} - 1)
+    and its length is its first h. The planner resets to this span instead of H when certain
+    parts in the data are shorter than H, so it never asks for a span the policy did not see.
+    """
+    span = np.asarray(span, dtype=np.int64)
+    prev = np.concatenate([[0], span[:-1]])
+    starts = (span > 0) & (span != prev - 1)
+    lengths = np.sort(span[starts])[::-1]
+    if lengths.size == 0:
+        return 0
+    return int(min(horizon, lengths[max(int(np.ceil(share * lengths.size)) - 1, 0)]))
