@@ -5,8 +5,8 @@ Tokens per timestep, by ``condition``:
 * ``segmented`` (UNREST): ``(x_R, x_s, x_a)`` with ``x_R = f_R(z_t) + f_h(h_t)`` in certain
   parts and the dummy ``f_h(0)`` in uncertain ones, where ``z_t`` is R^h_t standardised by the
   mean and std of the training's R^h at the same span h (``span_return_mean/std``); with
-  ``span_as_token`` the span gets its own token, ``(f_h(h_t), f_R(z_t), x_s, x_a)``; without the span embedding, ``f_h`` shrinks
-  to two entries (certain / dummy).
+  ``span_as_token`` the span gets its own token, ``(f_h(h_t), f_R(z_t), x_s, x_a)``; without
+  the span embedding, ``f_h`` shrinks to two entries (certain / dummy).
 * ``return_to_go`` (DT): ``(f_R(R_t / return_scale), x_s, x_a)`` with the global return-to-go.
 
 Why R^h gets its own statistics per span (deviation from one shared ``return_scale``, which
