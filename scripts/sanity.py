@@ -38,7 +38,9 @@ TASKS: dict[str, dict[str, Any]] = {
     # A task no setting was chosen on: the junction with other traffic (more aggressive
     # drivers, later reveal, a harsher crash) and a different expert mix.
     "junction-heldout": {"env": "unrest/ToyDriving-v0", "episodes": 400, "target": None,
-                         "sample": False, "env_kwargs": {"heldout": True}},
+                         "sample": False, "env_kwargs": {
+                             "p_aggressive": 0.35, "crash_penalty": 8.0, "accel_noise_std": 0.4,
+                             "appear_ttc_range": [2.6, 3.4], "cross_speed_range": [9.0, 12.0]}},
 }  # fmt: skip
 
 PUBLISHED = {
@@ -73,13 +75,26 @@ def dataset_path(out: Path, task: str, seed: int) -> Path:
     return path
 
 
-def evaluate_run(task: str, run: Path, seed: int, out: Path, episodes: int) -> None:
+def evaluate_run(
+    task: str, method: str, run: Path, seed: int, out: Path, episodes: int
+) -> None:
     from unrest.evaluation.evaluate import evaluate, run_policy
 
     spec = TASKS[task]
     overrides: dict[str, Any] = {"deterministic": not spec["sample"]}
-    if spec["target"] is not None:
+    # The published target R conditions DT; UNREST's one-hot takes its own default target.
+    if spec["target"] is not None and method == "dt":
         overrides["target_return"] = spec["target"]
+    from unrest.pipeline.fit import RunDirError
+    from unrest.planning.planner import load_batch_planner
+
+    try:
+        load_batch_planner(run, **overrides)
+    except RunDirError as e:  # nothing segmented uncertain: the planner cannot be guided
+        if "without dummy tokens" not in str(e):
+            raise
+        overrides["guided"] = False
+        (out.parent / "notes.md").write_text(f"seed {seed}: evaluated unguided: {e}\n")
     evaluate(
         spec["env"], run_policy(run, **overrides), episodes=episodes,
         seed=10_000 + 1000 * seed, out=out, n_envs=50, progress=False,
@@ -173,7 +188,7 @@ def main() -> None:
                     fit_run(task, method, seed, args.sets, run, data)
                     out = args.out / task / label / f"seed_{seed}.jsonl"
                     out.parent.mkdir(parents=True, exist_ok=True)
-                    evaluate_run(task, run, seed, out, args.episodes)
+                    evaluate_run(task, method, run, seed, out, args.episodes)
                     print(f"{task} {label} seed {seed}: done", flush=True)
         write_table(args.out, task)
 

@@ -1,4 +1,5 @@
-"""The ``unrest`` command line: collect -> fit (or one stage) -> evaluate, plus info and demo.
+"""The ``unrest`` command line: collect -> fit (or one stage) -> evaluate, plus info, diagnose,
+demo, benchmark and report.
 
 Every failure a user can cause (a malformed dataset, a bad flag or config value, a run
 directory from another configuration, an unsafe file) is printed as one ``error:`` line and
@@ -526,6 +527,69 @@ def report(
     )
     for path in paths:
         typer.echo(str(path))
+
+
+def _headline(value: Any) -> Any:
+    """The diagnostics without their per-step and per-timestep lists, for the terminal."""
+    if isinstance(value, dict):
+        return {
+            k: _headline(v)
+            for k, v in value.items()
+            if not (isinstance(v, list) or k.endswith("by_timestep") or k == "spans_asked")
+        }
+    return value
+
+
+@app.command()
+@_guard
+def diagnose(
+    run: Annotated[Path, typer.Argument(help="a fitted run directory (unrest, dt or bc)")],
+    data: DataOpt,
+    env: Annotated[
+        str | None,
+        typer.Option(
+            "--env", help="env id for planner rollouts (the one-hot's fed bins, dummy share)"
+        ),
+    ] = None,
+    env_kwargs: EnvKwargsOpt = "{}",
+    episodes: Annotated[int, typer.Option("--episodes", min=1, help="rollout episodes")] = 10,
+    seed: Annotated[
+        int, typer.Option("--seed", min=0, help="seed of the rollouts and windows")
+    ] = 0,
+    windows: Annotated[
+        int, typer.Option("--windows", min=1, help="windows of DATA for the condition sensitivity")
+    ] = 2000,
+    out: Annotated[
+        Path | None,
+        typer.Option("--out", help="JSON to write (default RUN/diagnose.json; a PNG goes beside)"),
+    ] = None,
+) -> None:
+    """Check that the policy reads its conditions and that they lie where training put them:
+    condition sensitivity on DATA's windows (pass data the run was not trained on for a
+    held-out reading), u at t = 0 against eps, uncertain shares by timestep, the predictor's
+    flags (leave-one-out on the run's own data) and, with --env, the global-return bins the
+    planner feeds against those it realises. `unrest report RUN` draws the figure again."""
+    from unrest.data.io import load_dataset
+    from unrest.engine.checkpoint import atomic_write_json
+    from unrest.evaluation.diagnose import diagnose as run_diagnose
+    from unrest.evaluation.diagnose import plot_diagnostics
+
+    if not (run / "run.json").is_file():
+        raise ConfigError(f"{run} is not a fitted run directory (no run.json)")
+    result = run_diagnose(
+        run,
+        load_dataset(data),
+        env_id=env,
+        env_kwargs=_env_kwargs(env_kwargs) or None,
+        episodes=episodes,
+        seed=seed,
+        windows=windows,
+    )
+    path = out or run / "diagnose.json"
+    atomic_write_json(path, result)
+    png = plot_diagnostics(result, path.with_suffix(".png"))
+    typer.echo(json.dumps(_headline(result), indent=1, default=str))
+    typer.echo(f"wrote {path} and {png}")
 
 
 def main() -> None:  # pragma: no cover - the console script

@@ -258,3 +258,17 @@ def test_toy_driving_is_fast() -> None:
         if terminated or truncated:
             env.reset()
     assert n / (time.perf_counter() - start) > 5000
+
+
+def test_toy_driving_takes_its_settings_as_env_kwargs() -> None:
+    import gymnasium as gym
+
+    import unrest.envs
+
+    env = unrest.envs.make("unrest/ToyDriving-v0", p_aggressive=1.0, cross_speed_range=[9.0, 9.5])
+    assert env.unwrapped.config.cross_speed_range == (9.0, 9.5)
+    _, info = env.reset(seed=3)
+    assert info["cross_aggressive"]
+    gym.utils.env_checker.check_env(env.unwrapped)
+    with pytest.raises(TypeError, match="no setting"):
+        unrest.envs.make("unrest/ToyDriving-v0", heldout=True)

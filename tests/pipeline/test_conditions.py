@@ -14,7 +14,7 @@ import torch
 from unrest.config import PRESETS, resolve_fit_config
 from unrest.data.windows import QUANTILE_LEVELS, pack, timestep_quantiles
 from unrest.pipeline.benchmark import ENTRIES
-from unrest.pipeline.fit import fit, load_decision_model, load_npz
+from unrest.pipeline.fit import RunDirError, fit, load_decision_model, load_npz
 from unrest.planning.planner import load_batch_planner
 from unrest.uncertainty.segment import span_statistics, typical_reset_span
 
@@ -169,7 +169,7 @@ def test_a_policy_never_trained_on_the_dummy_token_is_not_fed_one(fitted, tmp_pa
     _, dataset, config = fitted
     config = replace(config, segmentation=replace(config.segmentation, mode="fixed"))
     fit(config, dataset, tmp_path / "fixed", progress=False)
-    with pytest.raises(ValueError, match="without dummy tokens"):
+    with pytest.raises(RunDirError, match="without dummy tokens"):
         load_batch_planner(tmp_path / "fixed")
     planner = load_batch_planner(tmp_path / "fixed", guided=False)
     planner.act(dataset.episodes[0].observations[:1], np.zeros(1))

@@ -86,7 +86,7 @@ careful driver at full cruise speed gets ~1.2 with no crash.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -137,8 +137,20 @@ class ToyDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
     # Annotated like gymnasium's own attribute (a ClassVar would clash with it under mypy).
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012
 
-    def __init__(self, config: ToyDrivingConfig | None = None, render_mode: str | None = None):
-        self.config = c = config or ToyDrivingConfig()
+    def __init__(
+        self,
+        config: ToyDrivingConfig | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ):
+        """``overrides``: ``ToyDrivingConfig`` fields by name (JSON-friendly env kwargs, e.g.
+        ``{"p_aggressive": 0.3, "crash_penalty": 8.0}``); ranges are given as lists."""
+        base = config or ToyDrivingConfig()
+        unknown = sorted(set(overrides) - set(base.__dataclass_fields__))
+        if unknown:
+            raise TypeError(f"ToyDriving has no setting {', '.join(unknown)}")
+        fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+        self.config = c = replace(base, **fixed)
         self.render_mode = render_mode
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         x_hi = c.road_length + c.v_max * c.dt

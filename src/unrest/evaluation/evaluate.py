@@ -129,8 +129,11 @@ def rollout(
     seed: int,
     on_result: Callable[[dict[str, Any]], None],
     on_start: Callable[[int], None] | None = None,
+    on_step: Callable[[int, dict[str, Any]], None] | None = None,
 ) -> None:
-    """Run ``episodes`` (indices) in lockstep over ``envs``; ``on_result(row)`` per episode."""
+    """Run ``episodes`` (indices) in lockstep over ``envs``; ``on_result(row)`` per episode,
+    and ``on_step(episode, step)`` per step with the policy's info for that row and the
+    reward its action received (the diagnostics read the planner's conditions this way)."""
     n = len(envs)
     queue = list(episodes)
     slots = [_Slot() for _ in range(n)]
@@ -170,6 +173,9 @@ def rollout(
             obs[row], reward, terminated, truncated, step_info = envs[row].step(
                 int(action) if np.ndim(action) == 0 else action
             )
+            if on_step is not None:
+                step = {k: np.asarray(v)[row].item() for k, v in info.items()}
+                on_step(slot.episode, {**step, "t": slot.length, "reward": float(reward)})
             slot.ret += float(reward)
             slot.length += 1
             rewards[row] = float(reward)

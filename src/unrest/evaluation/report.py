@@ -1159,6 +1159,15 @@ def build_report(
         except Exception as e:
             notes.append(f"{name}: skipped, cannot read run.json: {e}")
             continue
+        if (run_dir / "diagnose.json").is_file():
+            from unrest.evaluation.diagnose import plot_diagnostics
+
+            diag = json.loads((run_dir / "diagnose.json").read_text())
+            attempt(
+                f"{name}/diagnostics",
+                f"{slug}diagnostics.png",
+                functools.partial(plot_diagnostics, diag),
+            )
         if method != "unrest":
             notes.append(f"{name}: a {method} run, no uncertainty figures")
             continue

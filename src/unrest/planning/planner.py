@@ -362,6 +362,12 @@ def load_batch_planner(
     data_doc, norm, spec = read_data_document(run)
     dev = resolve_device(device)
     policy = load_decision_model(run / "policy", "policy", dev)
+    if config.method == "unrest" and planner_cfg.guided and not policy.spec.dummy_trained:
+        raise RunDirError(
+            f"{run}: its policy was trained without dummy tokens (fixed-horizon segmentation, or "
+            "no step segmented uncertain), so guided planning would feed it an embedding it "
+            "never learned; evaluate it with --set guided=false"
+        )
     truncated = predictor = uncertain_policy = None
     table_path = run / "policy" / GLOBAL_TARGETS
     global_targets = load_npz(table_path)["quantiles"] if table_path.is_file() else None

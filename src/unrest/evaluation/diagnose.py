@@ -1,0 +1,384 @@
+"""``unrest diagnose``: does the policy read its conditions, and are they where training put them?
+
+Each section answers one way an UNREST run can fail while every loss looks fine:
+
+* ``condition_sensitivity``: on windows of ``--data`` (pass data the run was not trained on for
+  a held-out reading), the policy's return condition is replaced by its 10th and then its 90th
+  percentile at the same span h (R^h; DT: R_t at the same timestep), and the global-return
+  one-hot by its 10th and 90th percentile at the same timestep; the mean action change in units
+  of the data's action std (discrete: total-variation distance of the action probabilities).
+  A condition the policy ignores reads ~0.
+* ``labels``: u_t at t = 0 (the empty-history step that is never labelled) against eps, the
+  shares of uncertain steps and of steps in uncertain parts, and those shares per timestep.
+* ``flagging``: the share of the data's states the test-time predictor flags (leave-one-out
+  when ``--data`` is the run's own data) against the share labelled uncertain, with its recall.
+* ``rollouts`` (with ``--env``): per planner step, the global-return bin fed against the bin of
+  the return actually realised from there, the share of steps whose fed bin holds < 1% of the
+  training steps, the share of steps on the dummy token, and the spans asked for.
+
+The JSON holds every number; :func:`plot_diagnostics` draws them (``unrest report`` finds the
+file in the run directory).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from unrest.config import FitConfig, from_dict
+from unrest.data.episode import EpisodeDataset
+from unrest.data.windows import PackedDataset, gather, pack, timestep_quantiles, window_index
+from unrest.engine.checkpoint import read_json
+from unrest.engine.trainer import inference, resolve_device
+from unrest.evaluation.evaluate import make_envs, rollout
+from unrest.models.decision import DecisionTransformer
+from unrest.pipeline.fit import (
+    global_condition,
+    load_decision_model,
+    load_return_model,
+    read_data_document,
+    segment_dataset,
+)
+from unrest.planning.planner import load_batch_planner
+from unrest.uncertainty.estimate import label_uncertainty
+from unrest.uncertainty.predictors import KDTreePredictor, load_predictor
+
+RARE_BIN = 0.01  # a one-hot bin holding less than this share of training steps is "rare"
+TIMESTEP_BINS = 40
+
+
+def relabel(run: Path, config: FitConfig, packed: PackedDataset) -> dict[str, np.ndarray]:
+    """u_t and the segmentation of ``packed`` by the run's own return models and eps."""
+    device = resolve_device("cpu")
+    model_a = load_return_model(run / "returns", "model_a", device)
+    model_s = load_return_model(run / "returns", "model_s", device)
+    raw = label_uncertainty(
+        model_a, model_s, packed, context=config.returns.label_context, kl=config.segmentation.kl
+    ).u
+    labelled = packed.timestep > 0
+    u = np.where(labelled, raw, 0.0)
+    eps = float(read_json(run / "uncertainty" / "done.json")["eps"])
+    return {"u_raw": raw, "u": u, **segment_dataset(packed, u, eps, config)}
+
+
+def _per_span_quantiles(span: np.ndarray, values: np.ndarray, q: float, horizon: int) -> np.ndarray:
+    """[H + 1] the q-quantile of ``values`` at each span (nearest seen span where unseen)."""
+    seen = np.unique(span[span > 0])
+    out = np.zeros(horizon + 1)
+    if seen.size == 0:
+        return out
+    at = np.array([np.quantile(values[span == h], q) for h in seen])
+    h = np.arange(1, horizon + 1)
+    out[1:] = at[np.abs(h[:, None] - seen[None, :]).argmin(axis=1)]
+    return out
+
+
+def _action_change(
+    model: DecisionTransformer, low: torch.Tensor, high: torch.Tensor, action_std: np.ndarray
+) -> float:
+    """Mean change between two [B, act_dim] outputs, in the data's action std (Box) or as the
+    total-variation distance of the action probabilities (discrete)."""
+    if model.spec.discrete:
+        p, q = torch.softmax(low, -1), torch.softmax(high, -1)
+        return float(0.5 * (p - q).abs().sum(-1).mean())
+    scale = torch.from_numpy(np.maximum(action_std, 1e-6).astype(np.float32))
+    return float(((high - low).abs() / scale).mean())
+
+
+def condition_sensitivity(
+    model: DecisionTransformer,
+    packed: PackedDataset,
+    returns: np.ndarray,  # [N] the condition the policy was trained on (R^h_t, or R_t for DT)
+    spans: np.ndarray,  # [N] h_t (zeros for DT)
+    global_values: np.ndarray,  # [N] what the one-hot encodes
+    windows: int,
+    seed: int,
+) -> dict[str, float]:
+    s = model.spec
+    rng = np.random.default_rng(seed)
+    candidates = np.flatnonzero(spans > 0) if s.condition == "segmented" else np.arange(len(spans))
+    if s.condition == "none" or candidates.size == 0:
+        return {}
+    ends = rng.choice(candidates, size=min(windows, candidates.size), replace=False)
+    starts = np.maximum(packed.episode_start[ends], ends - s.context + 1)
+    w = window_index(packed, starts, s.context)
+    read = torch.from_numpy(ends - starts)
+    base = {
+        "states": torch.from_numpy(gather(packed.states, w)),
+        "actions": torch.from_numpy(gather(packed.actions, w)),
+        "spans": torch.from_numpy(gather(spans.astype(np.int64), w)),
+    }
+    timestep = packed.timestep[w.index]
+    if s.condition == "segmented":
+        low_r = _per_span_quantiles(spans, returns, 0.1, s.horizon)[spans[w.index]]
+        high_r = _per_span_quantiles(spans, returns, 0.9, s.horizon)[spans[w.index]]
+    else:
+        table = timestep_quantiles(returns, packed.timestep)
+        low_r, high_r = table[timestep, 2], table[timestep, 18]
+    g_table = timestep_quantiles(global_values, packed.timestep)
+    g_values = gather(global_values.astype(np.float32), w)
+    r_values = gather(returns.astype(np.float32), w)
+    action_std = packed.action_targets.std(axis=0) if not s.discrete else np.ones(1)
+
+    def act(r: np.ndarray, g: np.ndarray) -> torch.Tensor:
+        with inference(model):
+            return model(
+                **base,
+                returns=torch.from_numpy(r.astype(np.float32)),
+                global_returns=torch.from_numpy(g.astype(np.float32)),
+                read=read,
+            )
+
+    name = "span_return" if s.condition == "segmented" else "return_to_go"
+    out = {name: _action_change(model, act(low_r, g_values), act(high_r, g_values), action_std)}
+    if s.use_global_return:
+        g_low, g_high = g_table[timestep, 2], g_table[timestep, 18]
+        out["global_return"] = _action_change(
+            model, act(r_values, g_low), act(r_values, g_high), action_std
+        )
+    return out
+
+
+def _by_timestep(timestep: np.ndarray, values: np.ndarray) -> dict[str, list[float]]:
+    edges = np.unique(np.linspace(0, timestep.max() + 1, TIMESTEP_BINS + 1).astype(np.int64))
+    which = np.clip(np.searchsorted(edges, timestep, side="right") - 1, 0, len(edges) - 2)
+    count = np.bincount(which, minlength=len(edges) - 1)
+    total = np.bincount(which, weights=values.astype(np.float64), minlength=len(edges) - 1)
+    share = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+    return {"timestep": edges[:-1].tolist(), "share": [float(v) for v in share]}
+
+
+def leave_one_out_flags(predictor: Any, states: np.ndarray, own: bool) -> np.ndarray:
+    """[N] the predictor's flags; for a kNN predictor asked about its own states, each
+    state's own entry is left out of its neighbours (else every labelled state votes for
+    itself)."""
+    if not (own and isinstance(predictor, KDTreePredictor)):
+        return np.asarray(predictor.uncertain(states), bool)
+    flags = np.empty(len(states), bool)
+    for lo in range(0, len(states), 4096):
+        q = states[lo : lo + 4096]
+        idx = predictor.index.query(q, predictor.k + 1)  # [B, k + 1]
+        rows = np.arange(lo, lo + len(q))[:, None]
+        keep = idx != rows
+        # Drop the query's own index where found, else the farthest neighbour.
+        keep[~keep.any(axis=1) | (keep.sum(axis=1) > predictor.k), -1] = False
+        u = np.where(keep, predictor.u[idx], 0.0).sum(axis=1) / predictor.k
+        flags[lo : lo + len(q)] = u > predictor.eps
+    return flags
+
+
+def rollout_conditions(
+    run: Path,
+    env_id: str,
+    env_kwargs: dict[str, Any] | None,
+    episodes: int,
+    seed: int,
+    train_bins: np.ndarray,
+) -> dict[str, Any]:
+    """Planner rollouts: which one-hot bin was fed, which one the return realised from there
+    fell in, and how often the dummy token was on."""
+    planner = load_batch_planner(run, n_envs=min(episodes, 8))
+    steps: dict[int, list[dict[str, Any]]] = {}
+    envs = make_envs(env_id, planner.n, env_kwargs)
+    try:
+        rollout(
+            envs,
+            planner,
+            range(episodes),
+            seed,
+            lambda row: None,
+            on_step=lambda ep, step: steps.setdefault(ep, []).append(step),
+        )
+    finally:
+        for env in envs:
+            env.close()
+    config = from_dict(FitConfig, read_json(run / "run.json")["config"])
+    spec = planner.policy.spec
+    fed, realised, dummy, spans, t_all = [], [], [], [], []
+    for ep_steps in steps.values():
+        rewards = np.array([s["reward"] for s in ep_steps])
+        if config.policy.global_return == "window":
+            c = np.concatenate([[0.0], np.cumsum(rewards)])
+            t = np.arange(len(rewards))
+            actual = c[np.minimum(t + config.policy.global_return_window, len(rewards))] - c[t]
+        else:
+            actual = np.cumsum(rewards[::-1])[::-1]
+        fed.append([s["global_condition"] for s in ep_steps])
+        realised.append(actual)
+        dummy.append([bool(s["uncertain"]) for s in ep_steps])
+        spans.append([int(s["h"]) for s in ep_steps])
+        t_all.append(np.arange(len(ep_steps)))
+    fed_bins = one_hot_bins(spec, np.concatenate(fed))
+    real_bins = one_hot_bins(spec, np.concatenate(realised))
+    dummy_flat = np.concatenate(dummy)
+    span_flat = np.concatenate(spans)
+    return {
+        "episodes": episodes,
+        "steps": int(fed_bins.size),
+        "fed_bin": fed_bins.tolist(),
+        "realised_bin": real_bins.tolist(),
+        "share_fed_in_rare_bins": float((train_bins[fed_bins] < RARE_BIN).mean()),
+        "mean_bin_gap": float(np.abs(fed_bins - real_bins).mean()),
+        "share_dummy": float(dummy_flat.mean()),
+        "dummy_by_timestep": _by_timestep(np.concatenate(t_all), dummy_flat),
+        "spans_asked": {
+            str(h): int(n) for h, n in zip(*np.unique(span_flat, return_counts=True), strict=True)
+        },
+    }
+
+
+def one_hot_bins(spec: Any, values: np.ndarray) -> np.ndarray:
+    """The global-return one-hot's bin of each raw value (``DecisionTransformer``'s rule)."""
+    width = max(spec.global_return_high - spec.global_return_low, 1e-8)
+    bins = np.floor((np.asarray(values) - spec.global_return_low) / width * spec.return_bins)
+    return np.clip(bins, 0, spec.return_bins - 1).astype(np.int64)
+
+
+def diagnose(
+    run: Path,
+    dataset: EpisodeDataset,
+    *,
+    env_id: str | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    episodes: int = 10,
+    seed: int = 0,
+    windows: int = 2000,
+) -> dict[str, Any]:
+    run = Path(run)
+    config = from_dict(FitConfig, read_json(run / "run.json")["config"])
+    data_doc, norm, _ = read_data_document(run)
+    packed = pack(dataset, norm)
+    policy = load_decision_model(run / "policy", "policy", torch.device("cpu"))
+    own = len(dataset) == data_doc["n_transitions"] and dataset.name == data_doc["name"]
+    report: dict[str, Any] = {
+        "run": str(run),
+        "method": config.method,
+        "data": dataset.name,
+        "data_is_the_runs_own": bool(own),
+    }
+    g_values = global_condition(packed, config.policy)
+    if config.method == "unrest":
+        labels = relabel(run, config, packed)
+        spans, returns = labels["span"].astype(np.int64), labels["truncated_return"]
+        eps = float(read_json(run / "uncertainty" / "done.json")["eps"])
+        first = packed.timestep == 0
+        report["labels"] = {
+            "eps": eps,
+            "u_at_t0": {
+                "quantiles": {
+                    str(q): float(np.quantile(labels["u_raw"][first], q)) for q in (0.1, 0.5, 0.9)
+                },
+                "share_above_eps": float((labels["u_raw"][first] > eps).mean()),
+            },
+            "share_uncertain_steps": float(labels["uncertain_step"].mean()),
+            "share_in_uncertain_parts": float(labels["in_uncertain_part"].mean()),
+            "in_uncertain_part_by_timestep": _by_timestep(
+                packed.timestep, labels["in_uncertain_part"]
+            ),
+            "u_labelled_quantiles": {
+                str(q): float(np.quantile(labels["u"][~first], q)) for q in (0.5, 0.9, 0.95, 0.99)
+            },
+        }
+        if config.planner.guided and (run / "predictor" / "done.json").is_file():
+            flags = leave_one_out_flags(load_predictor(run / "predictor"), packed.states, own)
+            labelled_uncertain = labels["uncertain_step"].astype(bool)
+            report["flagging"] = {
+                "leave_one_out": bool(own),
+                "share_flagged": float(flags.mean()),
+                "share_labelled_uncertain": float(labelled_uncertain.mean()),
+                "recall": float(flags[labelled_uncertain].mean())
+                if labelled_uncertain.any()
+                else None,
+                "flagged_among_certain": float(flags[~labelled_uncertain].mean()),
+                "flagged_by_timestep": _by_timestep(packed.timestep, flags),
+            }
+    else:
+        spans, returns = np.zeros(packed.n_steps, np.int64), packed.returns(1.0)
+    report["condition_sensitivity"] = condition_sensitivity(
+        policy, packed, returns, spans, g_values, windows, seed
+    )
+    if policy.spec.use_global_return:
+        train_bins = np.bincount(
+            one_hot_bins(policy.spec, g_values), minlength=policy.spec.return_bins
+        ) / max(len(g_values), 1)
+        report["global_return_bins"] = {"training_share": train_bins.tolist()}
+        if env_id is not None:
+            report["rollouts"] = rollout_conditions(
+                run, env_id, env_kwargs, episodes, seed, train_bins
+            )
+    return report
+
+
+def plot_diagnostics(report: dict[str, Any], path: Path) -> Path:
+    """Four panels: condition sensitivity; uncertain share per timestep (labels, predictor,
+    rollouts); fed against realised one-hot bins; u at t = 0 against eps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(11, 8), layout="constrained")
+    fig.suptitle(
+        f"Diagnostics of {Path(report['run']).name} ({report['method']}) on {report['data']}"
+    )
+    ax = axes[0, 0]
+    sens = report.get("condition_sensitivity", {})
+    ax.bar(list(sens), list(sens.values()), color="tab:blue")
+    ax.set_ylabel("action change, 10th -> 90th percentile (action std / TV)")
+    ax.set_title("Does the policy read its conditions?")
+    ax = axes[0, 1]
+    curves = [
+        (
+            "labels: in uncertain parts",
+            report.get("labels", {}).get("in_uncertain_part_by_timestep"),
+        ),
+        ("predictor: flagged", report.get("flagging", {}).get("flagged_by_timestep")),
+        ("rollouts: dummy token", report.get("rollouts", {}).get("dummy_by_timestep")),
+    ]
+    for label, curve in curves:
+        if curve:
+            ax.plot(curve["timestep"], curve["share"], marker=".", label=label)
+    ax.set_xlabel("timestep")
+    ax.set_ylabel("share of steps")
+    ax.set_title("Uncertain at training and at test time")
+    if any(c for _, c in curves):
+        ax.legend(fontsize=8)
+    ax = axes[1, 0]
+    roll = report.get("rollouts")
+    if roll:
+        ax.scatter(roll["realised_bin"], roll["fed_bin"], s=6, alpha=0.3, color="tab:orange")
+        share = np.asarray(report["global_return_bins"]["training_share"])
+        ax2 = ax.twinx()
+        ax2.bar(np.arange(share.size), share, color="tab:gray", alpha=0.3)
+        ax2.set_ylabel("training share of the bin")
+        ax.set_title(
+            f"One-hot: fed vs realised bin ({100 * roll['share_fed_in_rare_bins']:.0f}% "
+            f"fed in bins < {100 * RARE_BIN:g}% of training)"
+        )
+    else:
+        ax.set_title("One-hot: no rollouts (pass --env)")
+    ax.set_xlabel("bin of the realised return")
+    ax.set_ylabel("bin fed")
+    ax = axes[1, 1]
+    labels = report.get("labels")
+    if labels:
+        q = labels["u_at_t0"]["quantiles"]
+        ax.bar(
+            ["t=0 q10", "t=0 q50", "t=0 q90"], [q["0.1"], q["0.5"], q["0.9"]], color="tab:purple"
+        )
+        ax.bar(
+            ["t>0 q50", "t>0 q90", "t>0 q99"],
+            [labels["u_labelled_quantiles"][k] for k in ("0.5", "0.9", "0.99")],
+            color="tab:blue",
+        )
+        ax.axhline(labels["eps"], color="tab:red", ls="--", label=f"eps = {labels['eps']:.3g}")
+        ax.set_yscale("symlog", linthresh=1e-2)
+        ax.legend(fontsize=8)
+    ax.set_title("u at t = 0 (never labelled) and after")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
