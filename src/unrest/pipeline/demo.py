@@ -47,13 +47,14 @@ METHODS: tuple[Method, ...] = ("unrest", "dt", "bc")
 DEMO_SETTINGS = (
     "segmentation.min_uncertain=20",
     "segmentation.horizon=20",
+    "segmentation.eps_quantile=-1",
     "segmentation.eps=0.15",
 )
 
 
-# The town at 10 Hz keeps the paper's c = 20 and H = 100; its u has no natural scale, so eps is
-# the 0.95 quantile of the dataset's u.
-TOWN_SETTINGS = ("segmentation.eps_quantile=0.95",)
+# The town at 10 Hz keeps the paper's c = 20 and H = 100 and the presets' eps, the 0.95
+# quantile of the labelled steps' u (its u has no natural scale).
+TOWN_SETTINGS: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)

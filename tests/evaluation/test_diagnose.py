@@ -1,0 +1,73 @@
+"""``unrest diagnose``: each reading measures what it says, and the command runs on a tiny run."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.pipeline.test_cli import TINY, invoke, toy_data, unrest_run  # noqa: F401 (fixtures)
+from unrest.data.io import load_dataset
+from unrest.data.windows import pack
+from unrest.evaluation.diagnose import condition_sensitivity, leave_one_out_flags
+from unrest.pipeline.fit import load_decision_model, load_npz
+from unrest.uncertainty.predictors import KDTreePredictor
+
+
+def test_diagnose_writes_every_section_and_report_draws_it(unrest_run: Path, toy_data: Path):  # noqa: F811
+    out = unrest_run / "diag" / "d.json"
+    code, output = invoke(
+        "diagnose", unrest_run, "--data", toy_data, "--env", "unrest/ToyDriving-v0",
+        "--episodes", 2, "--windows", 200, "--out", out,
+    )  # fmt: skip
+    assert code == 0, output
+    d = json.loads(out.read_text())
+    assert d["data_is_the_runs_own"] and d["flagging"]["leave_one_out"]
+    sens = d["condition_sensitivity"]
+    assert set(sens) == {"span_return", "global_return"}
+    assert all(math.isfinite(v) and v >= 0 for v in sens.values())
+    assert d["labels"]["u_at_t0"]["share_above_eps"] >= 0
+    roll = d["rollouts"]
+    assert roll["steps"] == len(roll["fed_bin"]) == len(roll["realised_bin"]) > 0
+    assert 0 <= roll["share_fed_in_rare_bins"] <= 1 and 0 <= roll["share_dummy"] <= 1
+    assert out.with_suffix(".png").stat().st_size > 1000
+    (unrest_run / "diagnose.json").write_text(out.read_text())
+    code, output = invoke("report", unrest_run, "--no-rollouts")
+    assert code == 0, output
+    assert any(p.name.endswith("diagnostics.png") for p in (unrest_run / "figures").iterdir())
+
+
+def test_a_policy_that_ignores_its_condition_reads_zero(unrest_run: Path, toy_data: Path):  # noqa: F811
+    dataset = load_dataset(toy_data)
+    policy = load_decision_model(unrest_run / "policy", "policy", torch.device("cpu"))
+    labels = load_npz(unrest_run / "uncertainty" / "labels.npz")
+    packed = pack(dataset, dataset.norm_stats())
+    args = (packed, labels["truncated_return"], labels["span"].astype(np.int64),
+            packed.returns(1.0), 300, 0)  # fmt: skip
+    reading = condition_sensitivity(policy, *args)
+    assert reading["span_return"] > 1e-4
+    with torch.no_grad():
+        for p in policy.embed_return.parameters():
+            p.zero_()  # the return embedding now carries nothing
+    assert condition_sensitivity(policy, *args)["span_return"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_leave_one_out_flags_match_a_loop() -> None:
+    rng = np.random.default_rng(0)
+    states = rng.normal(size=(300, 3)).astype(np.float32)
+    u = (rng.random(300) < 0.2) * 5.0
+    predictor = KDTreePredictor(states, u, eps=1.0, neighbours=4, backend="exact")
+    flags = leave_one_out_flags(predictor, states, own=True)
+    for i in range(0, 300, 7):
+        d = ((states - states[i]) ** 2).sum(axis=1)
+        d[i] = np.inf
+        assert flags[i] == (u[np.argsort(d)[:4]].mean() > 1.0), i
+    # Asked about other states, nothing is left out.
+    other = rng.normal(size=(50, 3)).astype(np.float32)
+    np.testing.assert_array_equal(
+        leave_one_out_flags(predictor, other, own=False), predictor.uncertain(other)
+    )
