@@ -75,9 +75,7 @@ def dataset_path(out: Path, task: str, seed: int) -> Path:
     return path
 
 
-def evaluate_run(
-    task: str, method: str, run: Path, seed: int, out: Path, episodes: int
-) -> None:
+def evaluate_run(task: str, method: str, run: Path, seed: int, out: Path, episodes: int) -> None:
     from unrest.evaluation.evaluate import evaluate, run_policy
 
     spec = TASKS[task]
@@ -158,7 +156,9 @@ def main() -> None:
     parser.add_argument("--methods", nargs="+", default=["bc", "dt", "unrest"])
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     parser.add_argument("--episodes", type=int, default=100, help="evaluation episodes per seed")
-    parser.add_argument("--label", default=None, help="row name (one method only); default: METHOD")
+    parser.add_argument(
+        "--label", default=None, help="row name (one method only); default: the method in capitals"
+    )
     parser.add_argument(
         "--set",
         dest="sets",
@@ -183,7 +183,7 @@ def main() -> None:
             for seed in args.seeds:
                 data = dataset_path(args.runs, task, seed)
                 for method in args.methods:
-                    label = args.label or method
+                    label = args.label or method.upper()
                     run = args.runs / task / label / f"seed_{seed}"
                     fit_run(task, method, seed, args.sets, run, data)
                     out = args.out / task / label / f"seed_{seed}.jsonl"

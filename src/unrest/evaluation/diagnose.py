@@ -36,6 +36,7 @@ from unrest.engine.trainer import inference, resolve_device
 from unrest.evaluation.evaluate import make_envs, rollout
 from unrest.models.decision import DecisionTransformer
 from unrest.pipeline.fit import (
+    RunDirError,
     global_condition,
     load_decision_model,
     load_return_model,
@@ -180,7 +181,13 @@ def rollout_conditions(
 ) -> dict[str, Any]:
     """Planner rollouts: which one-hot bin was fed, which one the return realised from there
     fell in, and how often the dummy token was on."""
-    planner = load_batch_planner(run, n_envs=min(episodes, 8))
+    guided = True
+    try:
+        planner = load_batch_planner(run, n_envs=min(episodes, 8))
+    except RunDirError as e:  # a policy that never saw the dummy token: roll it out unguided
+        if "without dummy tokens" not in str(e):
+            raise
+        planner, guided = load_batch_planner(run, n_envs=min(episodes, 8), guided=False), False
     steps: dict[int, list[dict[str, Any]]] = {}
     envs = make_envs(env_id, planner.n, env_kwargs)
     try:
@@ -217,6 +224,7 @@ def rollout_conditions(
     span_flat = np.concatenate(spans)
     return {
         "episodes": episodes,
+        "guided": guided,
         "steps": int(fed_bins.size),
         "fed_bin": fed_bins.tolist(),
         "realised_bin": real_bins.tolist(),
@@ -353,6 +361,8 @@ def plot_diagnostics(report: dict[str, Any], path: Path) -> Path:
         share = np.asarray(report["global_return_bins"]["training_share"])
         ax2 = ax.twinx()
         ax2.bar(np.arange(share.size), share, color="tab:gray", alpha=0.3)
+        ax.set_xlim(-0.5, share.size - 0.5)
+        ax.set_ylim(-0.5, share.size - 0.5)
         ax2.set_ylabel("training share of the bin")
         ax.set_title(
             f"One-hot: fed vs realised bin ({100 * roll['share_fed_in_rare_bins']:.0f}% "
