@@ -149,7 +149,9 @@ class ToyDrivingEnv(gym.Env[np.ndarray, np.ndarray]):
         unknown = sorted(set(overrides) - set(base.__dataclass_fields__))
         if unknown:
             raise TypeError(f"ToyDriving has no setting {', '.join(unknown)}")
-        fixed = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+        fixed: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()
+        }
         self.config = c = replace(base, **fixed)
         self.render_mode = render_mode
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
