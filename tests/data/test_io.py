@@ -30,7 +30,7 @@ from unrest.data import (
     load_dataset,
     save_dataset,
 )
-from unrest.data import io as data_io
+from unrest.data import d4rl as data_io
 
 BOX2 = ActionSpec(kind="box", dim=2, low=(-1.0, -1.0), high=(1.0, 1.0))
 DISCRETE4 = ActionSpec(kind="discrete", dim=1, n=4)

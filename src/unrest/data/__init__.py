@@ -8,14 +8,9 @@ from unrest.data.collect import (
     space_from_action_spec,
 )
 from unrest.data.episode import ActionSpec, DataError, Episode, EpisodeDataset, NormStats
-from unrest.data.io import (
-    DatasetNotFoundError,
-    describe_dataset,
-    load_dataset,
-    minari_root,
-    save_dataset,
-    validate_dataset,
-)
+from unrest.data.io import DatasetNotFoundError, describe_dataset, load_dataset, save_dataset
+from unrest.data.minari_io import minari_root
+from unrest.data.validation import validate_dataset
 
 __all__ = [
     "ActionSpec",

@@ -3,7 +3,8 @@
 An :class:`Episode` follows Minari's layout: ``T`` steps carry ``T + 1`` observations (the
 observation after the last action included), and termination and truncation are kept apart.
 Everything downstream (returns, windows, uncertainty) reads only the first ``T``
-observations, so a format that stores no final observation still loads (see ``unrest.data.io``).
+observations, so a format that stores no final observation still loads (see
+``unrest.data.d4rl``).
 """
 
 from __future__ import annotations
