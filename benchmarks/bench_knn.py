@@ -21,7 +21,7 @@ import numpy as np
 
 from common import parser, percentiles_ms, report, set_threads, write_result
 from data import make_states, query_states, town_states
-from unrest.uncertainty.predictors import (
+from unrest.uncertainty.knn import (
     ExactIndex,
     IVFIndex,
     KDTreeIndex,

@@ -25,7 +25,7 @@ from unrest.data.episode import ActionSpec, NormStats
 from unrest.models.decision import DecisionSpec, DecisionTransformer
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.planning.planner import BatchPlanner
-from unrest.uncertainty.predictors import KDTreePredictor
+from unrest.uncertainty.predictors import KNNPredictor
 
 OBS, ACT = 37, 2
 
@@ -54,7 +54,7 @@ def planners(gpt: GPTConfig, n_states: int, uncertain_share: float) -> dict[str,
     states = driving_states(n_states, OBS, rng)
     u = rng.exponential(size=n_states).astype(np.float32)
     t0 = time.perf_counter()
-    probe = KDTreePredictor(states, u, eps=0.0, neighbours=5)
+    probe = KNNPredictor(states, u, eps=0.0, neighbours=5)
     build_s = time.perf_counter() - t0
     # eps so that about ``uncertain_share`` of fresh states score above it
     scores = probe.score(driving_states(2000, OBS, np.random.default_rng(7)))

@@ -15,7 +15,7 @@ from unrest.data.io import load_dataset
 from unrest.data.windows import pack
 from unrest.evaluation.diagnose import condition_sensitivity, leave_one_out_flags
 from unrest.pipeline.fit import load_decision_model, load_npz
-from unrest.uncertainty.predictors import KDTreePredictor
+from unrest.uncertainty.predictors import KNNPredictor
 
 
 def test_diagnose_writes_every_section_and_report_draws_it(unrest_run: Path, toy_data: Path):  # noqa: F811
@@ -60,7 +60,7 @@ def test_leave_one_out_flags_match_a_loop() -> None:
     rng = np.random.default_rng(0)
     states = rng.normal(size=(300, 3)).astype(np.float32)
     u = (rng.random(300) < 0.2) * 5.0
-    predictor = KDTreePredictor(states, u, eps=1.0, neighbours=4, backend="exact")
+    predictor = KNNPredictor(states, u, eps=1.0, neighbours=4, backend="exact")
     flags = leave_one_out_flags(predictor, states, own=True)
     for i in range(0, 300, 7):
         d = ((states - states[i]) ** 2).sum(axis=1)

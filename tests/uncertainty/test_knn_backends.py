@@ -8,16 +8,15 @@ import numpy as np
 import pytest
 
 from unrest.engine.checkpoint import atomic_write_json
-from unrest.uncertainty.predictors import (
+from unrest.uncertainty.knn import (
     EXACT_UP_TO,
     ExactIndex,
     IVFIndex,
     KDTreeIndex,
-    KDTreePredictor,
     hnsw_available,
-    load_predictor,
     resolve_backend,
 )
+from unrest.uncertainty.predictors import KNNPredictor, load_predictor
 
 
 def brute(states: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
@@ -81,7 +80,7 @@ def test_predictor_backends_score_and_round_trip(tmp_path: Path, backend: str) -
     states = clustered(4000, 5, 5)
     u = np.random.default_rng(6).exponential(size=4000).astype(np.float32)
     queries = clustered(64, 5, 7)
-    predictor = KDTreePredictor(states, u, eps=1.0, neighbours=5, backend=backend)  # type: ignore[arg-type]
+    predictor = KNNPredictor(states, u, eps=1.0, neighbours=5, backend=backend)  # type: ignore[arg-type]
     assert predictor.backend == backend
     expected = u[brute(states, queries, 5)].astype(np.float64).mean(1)
     got = predictor.score(queries)
@@ -92,7 +91,7 @@ def test_predictor_backends_score_and_round_trip(tmp_path: Path, backend: str) -
     np.testing.assert_array_equal(predictor.uncertain(queries), got > 1.0)
     predictor.save(tmp_path)
     loaded = load_predictor(tmp_path)
-    assert isinstance(loaded, KDTreePredictor) and loaded.backend == backend
+    assert isinstance(loaded, KNNPredictor) and loaded.backend == backend
     np.testing.assert_array_equal(loaded.score(queries), got)
     if backend == "ivf":
         assert isinstance(loaded.index, IVFIndex) and isinstance(predictor.index, IVFIndex)
@@ -102,17 +101,17 @@ def test_predictor_backends_score_and_round_trip(tmp_path: Path, backend: str) -
 def test_predictor_files_without_a_backend_load_as_the_kdtree(tmp_path: Path) -> None:
     states = clustered(500, 3, 8)
     u = np.random.default_rng(9).exponential(size=500).astype(np.float32)
-    KDTreePredictor(states, u, eps=0.5, neighbours=3, backend="exact").save(tmp_path)
+    KNNPredictor(states, u, eps=0.5, neighbours=3, backend="exact").save(tmp_path)
     doc = {"kind": "kdtree", "eps": 0.5, "neighbours": 3}  # as written before backends
     atomic_write_json(tmp_path / "predictor.json", doc)
     loaded = load_predictor(tmp_path)
-    assert isinstance(loaded, KDTreePredictor) and loaded.backend == "kdtree"
+    assert isinstance(loaded, KNNPredictor) and loaded.backend == "kdtree"
 
 
 def test_repeated_score_is_cached_but_new_states_are_searched() -> None:
     states = clustered(1000, 4, 10)
     u = np.random.default_rng(11).exponential(size=1000).astype(np.float32)
-    predictor = KDTreePredictor(states, u, eps=1.0, neighbours=5)
+    predictor = KNNPredictor(states, u, eps=1.0, neighbours=5)
     q = clustered(3, 4, 12)
     first = predictor.score(q)
     first[:] = -1.0  # the caller's copy, not the cache

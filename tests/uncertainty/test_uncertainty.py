@@ -17,7 +17,7 @@ from unrest.uncertainty.estimate import label_uncertainty, resolve_threshold
 from unrest.uncertainty.kl import kl_divergence
 from unrest.uncertainty.predictors import (
     HeuristicPredictor,
-    KDTreePredictor,
+    KNNPredictor,
     NetworkPredictor,
     load_predictor,
 )
@@ -174,18 +174,18 @@ def test_kdtree_predictor_against_brute_force() -> None:
     u = rng.exponential(size=300).astype(np.float32)
     queries = rng.normal(size=(50, 4)).astype(np.float32)
     for k in (1, 5, 12):
-        predictor = KDTreePredictor(states, u, eps=1.0, neighbours=k)
+        predictor = KNNPredictor(states, u, eps=1.0, neighbours=k)
         dist = ((queries[:, None, :].astype(np.float64) - states[None]) ** 2).sum(-1)
         nearest = np.argsort(dist, axis=1)[:, :k]
         expected = u[nearest].astype(np.float64).mean(axis=1)
         np.testing.assert_allclose(predictor.score(queries), expected, rtol=1e-6)
         np.testing.assert_array_equal(predictor.uncertain(queries), expected > 1.0)
     # a dataset state is its own nearest neighbour
-    one = KDTreePredictor(states, u, eps=1.0, neighbours=1)
+    one = KNNPredictor(states, u, eps=1.0, neighbours=1)
     np.testing.assert_allclose(one.score(states[:10]), u[:10])
     # a single state (1-D) works, and k larger than the data clamps to all of it
     assert one.score(states[3]).shape == (1,)
-    few = KDTreePredictor(states[:3], u[:3], eps=0.0, neighbours=10)
+    few = KNNPredictor(states[:3], u[:3], eps=0.0, neighbours=10)
     np.testing.assert_allclose(few.score(queries[:2]), [u[:3].mean()] * 2, rtol=1e-6)
 
 
@@ -229,7 +229,7 @@ def _predictors() -> dict[str, object]:
     u = rng.exponential(size=200).astype(np.float32)
     labels = states[:, 0] > 0.2
     return {
-        "kdtree": KDTreePredictor(states, u, eps=0.7, neighbours=4),
+        "kdtree": KNNPredictor(states, u, eps=0.7, neighbours=4),
         "network": NetworkPredictor.fit(states, labels, hidden=8, steps=20, seed=0),
         "heuristic": HeuristicPredictor.fit(states, labels, dims=(0, 2)),
     }

@@ -45,7 +45,7 @@ from unrest.pipeline.fit import (
 )
 from unrest.planning.planner import load_batch_planner
 from unrest.uncertainty.estimate import label_uncertainty
-from unrest.uncertainty.predictors import KDTreePredictor, load_predictor
+from unrest.uncertainty.predictors import KNNPredictor, load_predictor
 
 RARE_BIN = 0.01  # a one-hot bin holding less than this share of training steps is "rare"
 TIMESTEP_BINS = 40
@@ -156,7 +156,7 @@ def leave_one_out_flags(predictor: Any, states: np.ndarray, own: bool) -> np.nda
     """[N] the predictor's flags; for a kNN predictor asked about its own states, each
     state's own entry is left out of its neighbours (else every labelled state votes for
     itself)."""
-    if not (own and isinstance(predictor, KDTreePredictor)):
+    if not (own and isinstance(predictor, KNNPredictor)):
         return np.asarray(predictor.uncertain(states), bool)
     flags = np.empty(len(states), bool)
     for lo in range(0, len(states), 4096):

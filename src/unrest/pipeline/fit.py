@@ -49,7 +49,7 @@ from unrest.pipeline.batches import (
 from unrest.uncertainty.estimate import label_uncertainty, resolve_threshold
 from unrest.uncertainty.predictors import (
     HeuristicPredictor,
-    KDTreePredictor,
+    KNNPredictor,
     NetworkPredictor,
 )
 from unrest.uncertainty.segment import (
@@ -593,11 +593,9 @@ def stage_predictor(ctx: FitContext) -> dict[str, Any]:
     labels = load_npz(ctx.stage_dir("uncertainty") / "labels.npz")
     eps = float(read_json(ctx.stage_dir("uncertainty") / "done.json")["eps"])
     states = ctx.packed.states
-    predictor: KDTreePredictor | NetworkPredictor | HeuristicPredictor
+    predictor: KNNPredictor | NetworkPredictor | HeuristicPredictor
     if cfg.kind == "kdtree":
-        predictor = KDTreePredictor(
-            states, labels["u"], eps, cfg.neighbours, backend=cfg.knn_backend
-        )
+        predictor = KNNPredictor(states, labels["u"], eps, cfg.neighbours, backend=cfg.knn_backend)
     elif cfg.kind == "network":
         predictor = NetworkPredictor.fit(
             states, labels["uncertain_step"], cfg.network_hidden, cfg.network_steps, ctx.config.seed

@@ -2,13 +2,9 @@
 
 Each maps normalised states ``[B, obs_dim]`` to a score and a certain/uncertain decision:
 
-* ``KDTreePredictor``: mean u of the k nearest dataset states (the paper's estimator).
-  Uncertain when the mean exceeds eps. The neighbour search has backends (``KnnBackend``):
-  ``kdtree`` (the paper's: scipy's cKDTree, exact), ``exact`` (brute force on BLAS, exact),
-  ``ivf`` (k-means cells, approximate), ``hnsw`` (an hnswlib graph, approximate; needs the
-  optional hnswlib) and ``auto`` (the default: exact brute force up to ``EXACT_UP_TO``
-  states, where one query costs well under a millisecond, the IVF index above).
-  ``benchmarks/bench_knn.py`` measures every backend against exact search.
+* ``KNNPredictor`` (``kind="kdtree"``): mean u of the k nearest dataset states (the paper's
+  estimator). Uncertain when the mean exceeds eps. The neighbour search is one of the
+  backends of :mod:`unrest.uncertainty.knn` (``knn_backend``), the paper's KD-tree among them.
 * ``NetworkPredictor``: a small classifier trained on the segmentation's uncertain-step labels;
   the score is P(uncertain), uncertain when above 0.5.
 * ``HeuristicPredictor``: one threshold per chosen state dimension, each fitted to the labels
@@ -19,13 +15,11 @@ All save as a JSON document plus safetensors arrays, and rebuild from them witho
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 from torch import nn
 
 from unrest.engine.checkpoint import (
@@ -36,6 +30,7 @@ from unrest.engine.checkpoint import (
 )
 from unrest.engine.checkpoint import atomic_write_json as write_json
 from unrest.engine.trainer import inference
+from unrest.uncertainty.knn import HNSWIndex, IVFIndex, KnnBackend, build_index, resolve_backend
 
 
 class UncertaintyPredictor(Protocol):
@@ -52,308 +47,13 @@ class UncertaintyPredictor(Protocol):
     def save(self, directory: Path) -> None: ...
 
 
-KnnBackend = Literal["auto", "ivf", "hnsw", "kdtree", "exact"]
+class KNNPredictor:
+    """Mean u of the k nearest dataset states (the paper's u_psi); the search is pluggable.
 
-EXACT_UP_TO = 50_000
-"""``auto`` searches exactly up to this many states (one query reads < 8 MB)."""
-
-
-class NeighbourIndex(Protocol):
-    name: str
-
-    def query(self, queries: np.ndarray, k: int) -> np.ndarray:
-        """[B, d] float32 -> [B, k] int64 indices of the nearest states, nearest first."""
-        ...
-
-
-class KDTreeIndex:
-    """The paper's KD-tree (scipy's cKDTree): exact."""
-
-    name = "kdtree"
-
-    def __init__(self, states: np.ndarray) -> None:
-        self.tree = cKDTree(states)
-
-    def query(self, queries: np.ndarray, k: int) -> np.ndarray:
-        _, idx = self.tree.query(queries, k=k)
-        return np.asarray(idx, dtype=np.int64).reshape(len(queries), k)
-
-
-def _refine(states: np.ndarray, cand: np.ndarray, q: np.ndarray, k: int) -> np.ndarray:
-    """The k nearest of candidate rows ``cand`` [m] to one query by float64 distance: [k]."""
-    exact = ((states[cand].astype(np.float64) - q.astype(np.float64)) ** 2).sum(-1)
-    return cand[np.argsort(exact, kind="stable")[:k]]
-
-
-def _dot_rows(x: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """x [n, d] @ q [d] without BLAS: numpy's own single-threaded loop. A multi-threaded
-    GEMV gains nothing at these sizes and stalls for milliseconds on a busy machine."""
-    return np.einsum("ij,j->i", x, q)
-
-
-def _smallest(d: np.ndarray, m: int) -> np.ndarray:
-    """Indices of the m smallest entries of a 1-D array (any order)."""
-    return np.arange(len(d)) if m >= len(d) else np.argpartition(d, m - 1)[:m]
-
-
-class ExactIndex:
-    """Exact brute force: squared distances by one BLAS matrix product per block of queries.
-
-    ``|x|^2 - 2 x.q`` in float32 ranks the states; the best ``k + 16`` candidates are then
-    re-ranked by distances recomputed in float64, so float32 cancellation cannot swap two
-    near-equal neighbours against what a float64 search would return. numpy, not torch: a
-    single query is latency-bound, and torch's thread pool adds milliseconds on a busy host.
+    Its kind stays ``"kdtree"`` (the config value and saved files name it so), but the
+    backend is chosen by ``knn_backend`` (:mod:`unrest.uncertainty.knn`): the paper's scipy
+    KD-tree is one of them, and the default ``auto`` runs exact or IVF search.
     """
-
-    name = "exact"
-
-    def __init__(self, states: np.ndarray) -> None:
-        self.states = np.ascontiguousarray(states, dtype=np.float32)
-        self.sq_norms = (self.states.astype(np.float64) ** 2).sum(1).astype(np.float32)
-        self.block = max(1, (1 << 24) // max(len(self.states), 1))  # <= 64 MB of scores
-
-    def query(self, queries: np.ndarray, k: int) -> np.ndarray:
-        q = np.ascontiguousarray(queries, dtype=np.float32)
-        m = min(len(self.states), k + 16)
-        out = np.empty((len(q), k), dtype=np.int64)
-        for lo in range(0, len(q), self.block):
-            qb = q[lo : lo + self.block]
-            if len(qb) == 1:
-                scores = (self.sq_norms - 2.0 * _dot_rows(self.states, qb[0]))[None]
-            else:
-                scores = self.sq_norms[None, :] - 2.0 * (qb @ self.states.T)  # [b, n]
-            for j in range(len(qb)):
-                out[lo + j] = _refine(self.states, _smallest(scores[j], m), qb[j], k)
-        return out
-
-
-def _nearest_centroid(
-    x: torch.Tensor, centroids: torch.Tensor, c_norms: torch.Tensor, block: int = 65536
-) -> torch.Tensor:
-    out = torch.empty(len(x), dtype=torch.int64)
-    for lo in range(0, len(x), block):
-        scores = torch.addmm(c_norms, x[lo : lo + block], centroids.T, alpha=-2.0)
-        out[lo : lo + block] = scores.argmin(dim=1)
-    return out
-
-
-FULL_SCAN_SHARE = 8
-"""An IVF index whose calibrated nprobe reaches 1/8 of its cells answers by exact search."""
-
-
-class IVFIndex:
-    """An inverted-file index: k-means cells; a query scans the states of its ``nprobe``
-    nearest cells (``IVF-Flat``), then re-ranks its best candidates in float64.
-
-    No extra dependency (the build uses torch matmuls, a query numpy). ``nlist`` defaults to
-    about sqrt(N) cells (1,000 at 1M states). ``nprobe`` is calibrated at build time: 256
-    dataset states serve as queries (their own entry excluded) and ``nprobe`` doubles from 1
-    until recall@k against exact search reaches ``target_recall`` (0.98: a margin over the
-    0.95 asked of fresh queries). Clustered data stops at a few cells; structureless data
-    climbs towards a full scan, and once 1/``FULL_SCAN_SHARE`` of the cells would be probed
-    the index answers by exact search instead (faster than gathering that many cells).
-    The cells and ``nprobe`` are saved with the predictor: a loaded one answers identically.
-    """
-
-    name = "ivf"
-
-    def __init__(
-        self,
-        states: np.ndarray,
-        nlist: int = 0,
-        nprobe: int = 0,
-        seed: int = 0,
-        iterations: int = 10,
-        target_recall: float = 0.98,
-        k: int = 5,
-        cells: dict[str, torch.Tensor] | None = None,
-    ) -> None:
-        x = torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32))
-        n = len(x)
-        if cells is not None:
-            centroids, order, offsets = (
-                cells["ivf_centroids"],
-                cells["ivf_order"],
-                cells["ivf_offsets"],
-            )
-            nprobe = nprobe or int(cells["ivf_nprobe"][0])
-        else:
-            nlist = nlist or int(min(max(1, round(n**0.5)), 4096))
-            centroids = self._kmeans(x, min(nlist, n), seed, iterations)
-            assign = _nearest_centroid(x, centroids, (centroids.double() ** 2).sum(1).float())
-            order = torch.argsort(assign, stable=True)
-            counts = torch.bincount(assign, minlength=len(centroids))
-            offsets = torch.cat([torch.zeros(1, dtype=torch.int64), counts.cumsum(0)])
-        self.centroids = centroids.numpy()
-        self.order = order.numpy()
-        self.offsets = offsets.numpy()
-        self.sorted_states = np.ascontiguousarray(states, dtype=np.float32)[self.order]
-        self.sorted_norms = (self.sorted_states.astype(np.float64) ** 2).sum(1).astype(np.float32)
-        self.c_norms = (self.centroids.astype(np.float64) ** 2).sum(1).astype(np.float32)
-        self.nprobe = nprobe or self.calibrate(target_recall, k, seed)
-        self._exact: ExactIndex | None = None
-
-    @staticmethod
-    def _kmeans(x: torch.Tensor, nlist: int, seed: int, iterations: int) -> torch.Tensor:
-        gen = torch.Generator().manual_seed(seed)
-        sample = x[torch.randperm(len(x), generator=gen)[: min(len(x), 64 * nlist)]]
-        centroids = sample[torch.randperm(len(sample), generator=gen)[:nlist]].clone()
-        for _ in range(iterations):
-            assign = _nearest_centroid(sample, centroids, (centroids.double() ** 2).sum(1).float())
-            sums = torch.zeros_like(centroids).index_add_(0, assign, sample)
-            counts = torch.bincount(assign, minlength=nlist)
-            empty = counts == 0
-            centroids = torch.where(
-                empty[:, None], centroids, sums / counts.clamp_min(1)[:, None].float()
-            )
-            if empty.any():  # re-seed empty cells at random sample points
-                pick = torch.randint(len(sample), (int(empty.sum()),), generator=gen)
-                centroids[empty] = sample[pick]
-        return centroids
-
-    def calibrate(self, target_recall: float, k: int, seed: int) -> int:
-        """The smallest nprobe (doubling) whose recall@k on dataset queries meets the target."""
-        n, nlist = len(self.sorted_states), len(self.centroids)
-        rng = np.random.default_rng([seed, 1])
-        pick = rng.choice(n, size=min(n, 256), replace=False)
-        queries = self.sorted_states[pick]
-        kk = min(k + 1, n)  # + 1: each query finds itself, which is not counted
-        truth = ExactIndex(self.sorted_states).query(queries, kk)
-        nprobe = 1
-        while nprobe < nlist:
-            found = self._search(queries, kk, nprobe)
-            hits = [
-                len((set(f) & set(t)) - {p}) / max(kk - 1, 1)
-                for f, t, p in zip(found, truth, pick, strict=True)
-            ]
-            if float(np.mean(hits)) >= target_recall:
-                break
-            nprobe *= 2
-        return min(nprobe, nlist)
-
-    def cells(self) -> dict[str, torch.Tensor]:
-        return {
-            "ivf_centroids": torch.from_numpy(self.centroids),
-            "ivf_order": torch.from_numpy(self.order),
-            "ivf_offsets": torch.from_numpy(self.offsets),
-            "ivf_nprobe": torch.tensor([self.nprobe], dtype=torch.int64),
-        }
-
-    def _search(self, q: np.ndarray, k: int, nprobe: int) -> np.ndarray:
-        """Positions (in the cell-sorted order) of the k nearest found per query."""
-        nprobe = min(nprobe, len(self.centroids))
-        out = np.empty((len(q), k), dtype=np.int64)
-        for i in range(len(q)):
-            probes = _smallest(self.c_norms - 2.0 * _dot_rows(self.centroids, q[i]), nprobe)
-            ranges = [(self.offsets[c], self.offsets[c + 1]) for c in probes]
-            cand = np.concatenate([np.arange(a, b) for a, b in ranges])
-            if len(cand) < k:  # too few states near this query: search them all
-                cand = np.arange(len(self.sorted_states))
-            d = self.sorted_norms[cand] - 2.0 * _dot_rows(self.sorted_states[cand], q[i])
-            best = cand[_smallest(d, min(len(cand), k + 16))]
-            out[i] = _refine(self.sorted_states, best, q[i], k)
-        return out
-
-    @property
-    def full_scan(self) -> bool:
-        """Structureless data needs so many cells that a plain exact scan is faster."""
-        return self.nprobe * FULL_SCAN_SHARE >= len(self.centroids)
-
-    def query(self, queries: np.ndarray, k: int) -> np.ndarray:
-        q = np.ascontiguousarray(queries, dtype=np.float32)
-        if self.full_scan:
-            if self._exact is None:
-                self._exact = ExactIndex(self.sorted_states)
-            return self.order[self._exact.query(q, k)]
-        return self.order[self._search(q, k, self.nprobe)]
-
-
-class HNSWIndex:
-    """An approximate hierarchical navigable small-world graph (hnswlib).
-
-    ``M`` links per node and ``ef_construction`` set the graph's quality; ``ef`` the breadth
-    of a search (raised to at least k). Defaults chosen with ``benchmarks/bench_knn.py``.
-    """
-
-    name = "hnsw"
-
-    def __init__(
-        self,
-        states: np.ndarray,
-        m: int = 16,
-        ef_construction: int = 100,
-        ef: int = 64,
-        threads: int = -1,
-        path: Path | None = None,
-    ) -> None:
-        import hnswlib
-
-        self.ef = int(ef)
-        self.index = hnswlib.Index(space="l2", dim=states.shape[1])
-        if path is not None:
-            self.index.load_index(str(path), max_elements=len(states))
-        else:
-            self.index.init_index(
-                max_elements=len(states), M=m, ef_construction=ef_construction, random_seed=0
-            )
-            self.index.set_num_threads(threads if threads > 0 else max(torch.get_num_threads(), 1))
-            self.index.add_items(states, np.arange(len(states)))
-        self.index.set_num_threads(1)  # a planner's query is small; threads only add latency
-
-    def query(self, queries: np.ndarray, k: int) -> np.ndarray:
-        self.index.set_ef(max(self.ef, k))
-        labels, _ = self.index.knn_query(queries, k=k)
-        return np.asarray(labels, dtype=np.int64).reshape(len(queries), k)
-
-    def save(self, path: Path) -> None:
-        tmp = path.with_name(f".{path.name}.tmp")
-        self.index.save_index(str(tmp))
-        tmp.replace(path)
-
-
-def hnsw_available() -> bool:
-    try:
-        import hnswlib  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def resolve_backend(backend: KnnBackend, n_states: int) -> str:
-    """The concrete backend ``auto`` (or an unavailable ``hnsw``) stands for."""
-    if backend == "auto":
-        return "exact" if n_states <= EXACT_UP_TO else "ivf"
-    if backend == "hnsw" and not hnsw_available():
-        warnings.warn(
-            "hnswlib is not installed; the uncertainty predictor uses the IVF index instead",
-            stacklevel=3,
-        )
-        return "ivf"
-    if backend not in ("ivf", "hnsw", "kdtree", "exact"):
-        raise ValueError(f"unknown nearest-neighbour backend {backend!r}")
-    return backend
-
-
-def build_index(
-    states: np.ndarray,
-    backend: str,
-    k: int = 5,
-    path: Path | None = None,
-    cells: dict[str, torch.Tensor] | None = None,
-) -> NeighbourIndex:
-    if backend == "kdtree":
-        return KDTreeIndex(states)
-    if backend == "exact":
-        return ExactIndex(states)
-    if backend == "ivf":
-        return IVFIndex(states, k=k, cells=cells)
-    if backend == "hnsw":
-        return HNSWIndex(states, path=path)
-    raise ValueError(f"unknown nearest-neighbour backend {backend!r}")
-
-
-class KDTreePredictor:
-    """Mean u of the k nearest dataset states (the paper's u_psi); the search is pluggable."""
 
     kind = "kdtree"
 
@@ -373,11 +73,6 @@ class KDTreePredictor:
         self.backend = resolve_backend(backend, len(self.u))
         self.index = build_index(self.states, self.backend, self.k, index_path, cells)
         self._last: tuple[np.ndarray, np.ndarray] | None = None
-
-    @property
-    def tree(self) -> NeighbourIndex:
-        """The neighbour index (named for the paper's KD-tree)."""
-        return self.index
 
     def score(self, states: np.ndarray) -> np.ndarray:
         q = np.ascontiguousarray(np.atleast_2d(states), dtype=np.float32)
@@ -556,7 +251,7 @@ def load_predictor(directory: Path) -> UncertaintyPredictor:
         arrays = load_tensors(directory / "predictor.safetensors")
         backend = doc.get("backend", "kdtree")  # files written before backends: the KD-tree
         index_file = directory / "predictor.hnsw"
-        return KDTreePredictor(
+        return KNNPredictor(
             arrays["states"].numpy(),
             arrays["u"].numpy(),
             doc["eps"],
