@@ -67,7 +67,14 @@ OutOpt = Annotated[
         "--out", help="run directory (created; re-running resumes it and skips finished stages)"
     ),
 ]
-MethodOpt = Annotated[str, typer.Option("--method", help="unrest, dt or bc")]
+MethodOpt = Annotated[
+    str,
+    typer.Option(
+        "--method",
+        help="unrest, dt (global return-to-go), bc (no return token), or the offline-RL "
+        "baselines marwil, iql, cql",
+    ),
+]
 PresetOpt = Annotated[
     str, typer.Option("--preset", help="tiny (CPU smoke sizes) or paper (the paper's Tables 5-7)")
 ]

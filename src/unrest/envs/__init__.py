@@ -1,6 +1,7 @@
 """Stochastic environments registered with gymnasium, each shipped with an expert.
 
-This package stands apart from the model stages: it imports gymnasium and numpy only.
+This package stands apart from the model stages: it imports no other part of ``unrest`` (only
+gymnasium, numpy and, for the town, SUMO's libsumo and sumolib).
 ``unrest collect`` rolls an env's expert out to build a dataset; ``unrest evaluate`` reads the
 episode metrics each env reports in the ``info`` of its last step (see ``EPISODE_METRICS``).
 """
