@@ -45,18 +45,14 @@ import numpy as np
 import sumo
 
 from unrest.envs.town.config import (
-    D_MAX,
     DT,
-    N_WAYPOINTS,
     OBS_DIM,
-    OBS_FIELDS,
     PENALTY,
     TEST_TOWNS,
     TEST_WEATHERS,
     TOWNS,
     TRAIN_TOWNS,
     TRAIN_WEATHERS,
-    WAYPOINT_SPACING,
     WEATHERS,
     EgoConfig,
     RouteConfig,
@@ -72,6 +68,16 @@ from unrest.envs.town.geometry import (
     off_paved,
     paved_raster,
     wrap_angle,
+)
+from unrest.envs.town.perception import (
+    CONTEXT_RANGE,
+    PEDESTRIAN_SIZE,
+    STOP_SIGNAL_STATES,
+    Agent,
+    Perception,
+    Trip,
+    observe,
+    perceive,
 )
 from unrest.envs.town.world import (
     SPACING,
@@ -92,52 +98,10 @@ _LENGTH, _WIDTH = _C.VAR_LENGTH, _C.VAR_WIDTH
 _VARS = [_POSITION, _SPEED, _ANGLE, _LENGTH, _WIDTH]
 _PERSON_VARS = [_POSITION, _SPEED, _ANGLE]
 EGO = "ego"
-CONTEXT_RANGE = 55.0  # m around the ego fetched from SUMO each step (> D_MAX)
-OBS_DEFAULTS = tuple(f[2] for f in OBS_FIELDS)
-PEDESTRIAN_SIZE = 0.5  # m, side of a pedestrian's square box
 RED_STATES = frozenset("rRu")  # crossing the stop line on these is running a red light
-STOP_SIGNAL_STATES = frozenset("rRuyY")  # observed as "red light ahead": the ego must stop
 
 # The open simulation of this process (libsumo holds one), or None.
 _ACTIVE: TownEnv | None = None
-
-
-@dataclass(slots=True)
-class Agent:
-    """A vehicle or pedestrian near the ego, in world and route coordinates."""
-
-    id: str
-    x: float  # m, box centre
-    y: float
-    yaw: float  # rad
-    speed: float  # m/s
-    length: float  # m
-    width: float  # m
-    s: float = math.nan  # m, route arc length of the nearest route point
-    lateral: float = math.inf  # m, signed offset from the route centreline (left positive)
-
-    @property
-    def box(self) -> Box:
-        return (self.x, self.y, self.yaw, self.length, self.width)
-
-
-@dataclass
-class Perception:
-    """What the env knows this step; the observation reads a noisy, range-limited subset and
-    the (privileged) expert reads all of it."""
-
-    vehicles: list[Agent] = field(default_factory=list)
-    pedestrians: list[Agent] = field(default_factory=list)
-    s: float = 0.0  # m, ego centre's route arc length
-    lateral: float = 0.0  # m, left positive
-    heading_error: float = 0.0  # rad, route heading - ego yaw
-    index: int = 0  # route point nearest the ego
-    leader: Agent | None = None
-    leader_gap: float = math.inf  # m, bumper to bumper along the route
-    pedestrian: Agent | None = None
-    pedestrian_gap: float = math.inf  # m, ego front bumper to the pedestrian along the route
-    next_stop: StopLine | None = None
-    light_state: str = ""  # SUMO state char of the ego's link at next_stop ("" if no light)
 
 
 @dataclass
@@ -231,7 +195,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self.map: TownMap = load_map(self.town_name)
         self.route: Route | None = None
         self.ego = Bicycle(self.ego_cfg, 1.0, np.random.default_rng(0))
-        self.perception = Perception()
+        self._perception: Perception | None = None
         self.stats = EpisodeStats()
         self.time = 0.0
         self.max_time = 0.0
@@ -240,12 +204,10 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self._ignoring: dict[str, bool] = {}
         self._spawned = 0
         self._persons = 0
-        self.served_stops: set[int] = set()  # indices of route.stops whose stop sign was served
         self._prev_steer_target = 0.0
         self._renderer: Any = None
         self.caption = ""  # drawn under rendered frames; see set_caption
         self.profile: list[float] = []  # m/s per route point, see speed_profile
-        self._route_xy = np.zeros((2, 0))  # route points as arrays, for vectorised projection
         self._paved = paved_raster(self.town_name)
 
     # ----------------------------------------------------------------------- simulation
@@ -337,6 +299,18 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
     def running(self) -> bool:
         """Whether this env holds an open SUMO simulation."""
         return self._running
+
+    @property
+    def perception(self) -> Perception:
+        """What the ego perceives now (``perception.Perception``); reset() makes the first."""
+        if self._perception is None:
+            raise RuntimeError("call reset() first")
+        return self._perception
+
+    @property
+    def served_stops(self) -> frozenset[int]:
+        """Indices of route.stops whose stop sign the ego has stood at."""
+        return self.perception.served_stops
 
     # --------------------------------------------------------------------------- traffic
 
@@ -430,17 +404,16 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
             self.route = plan_route(self.map, rng, self.route_cfg)
         route = self.route
         self.profile = speed_profile(route, self.task.curve_lat_accel, self.task.comfort_decel)
-        self._route_xy = np.asarray([route.xs, route.ys])
+        self._trip = Trip(self.map, self.weather, self.ego_cfg, route, tuple(self.profile))
         self._paved = paved_raster(self.town_name)
         self.ego = Bicycle(self.ego_cfg, self.weather.friction, rng)
         self.ego.reset(route.xs[0], route.ys[0], route.headings[0])
-        self.perception = Perception()
+        self._perception = None
         self.stats = EpisodeStats()
         self.time = 0.0
         self.max_time = route.length / self.task.min_mean_speed + self.task.time_slack
         self._vehicle_type, self._ignoring = {}, {}
         self._spawned, self._persons = 0, 0
-        self.served_stops = set()
         self._prev_steer_target = 0.0
 
         first_lane = self.map.lanes[route.lanes[0]]
@@ -473,10 +446,14 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         libsumo.simulationStep()
         self._move_pending = False
         self._perceive()
-        return self._observation(), {"revealed": False, "town": self.town_name, "weather": weather}
+        return observe(self.perception, rng), {
+            "revealed": False,
+            "town": self.town_name,
+            "weather": weather,
+        }
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self.route is None or not self._running:
+        if self._perception is None or not self._running:
             raise RuntimeError("call reset() before step()")
         try:
             return self._step(action)
@@ -517,9 +494,10 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self.stats.steps += 1
         # SUMO teleports a vehicle that has stood still for --time-to-teleport (60 s, sooner
         # than our blocked_time): the ego leaves the simulation, and the episode ends there,
-        # blocked, on the last perception.
+        # blocked, on the last perception (with the ego's own state and the clock moved on).
         if EGO in libsumo.simulation.getStartingTeleportIDList():
             events = ["blocked"]
+            self._perception = replace(self.perception, ego=self.ego.state, time=self.time)
         else:
             if self._traffic_on:
                 self._maintain_traffic()
@@ -553,7 +531,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
                 "destination" if arrived else (events[0] if events else "time_limit")
             )
             info.update(self.episode_metrics())
-        return self._observation(), reward, terminated, truncated, info
+        return observe(p, self.np_random), reward, terminated, truncated, info
 
     def _maintain_traffic(self) -> None:
         """Every second, top the vehicles (ego excluded, waiting insertions included) and the
@@ -572,26 +550,9 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
     # ------------------------------------------------------------------------ perception
 
     def _perceive(self) -> None:
-        assert self.route is not None
-        route, st, c = self.route, self.ego.state, self.ego_cfg
-        p = Perception()
-        # Ego on the route: nearest resampled point in a forward window (the ego never reverses).
-        prev = self.perception.index
-        # The ego moves at most 1.5 m per step (15 m/s); the window allows for drift.
-        lo, hi = max(0, prev - 3), min(len(route.xs), prev + 8)
-        best, best_d = prev, math.inf
-        for i in range(lo, hi):
-            d = (route.xs[i] - st.x) ** 2 + (route.ys[i] - st.y) ** 2
-            if d < best_d:
-                best, best_d = i, d
-        p.index = best
-        h = route.headings[best]
-        dx, dy = st.x - route.xs[best], st.y - route.ys[best]
-        along = dx * math.cos(h) + dy * math.sin(h)
-        p.s = min(route.length, max(0.0, best * SPACING + along))
-        p.lateral = -dx * math.sin(h) + dy * math.cos(h)
-        p.heading_error = wrap_angle(h - st.yaw)
-
+        st = self.ego.state
+        vehicles: list[Agent] = []
+        pedestrians: list[Agent] = []
         results = libsumo.vehicle.getContextSubscriptionResults(EGO)
         for aid, r in results.items():
             if aid == EGO:
@@ -599,7 +560,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
             x, y = r[_POSITION]
             yaw = math.radians(90.0 - r[_ANGLE])  # SUMO: degrees clockwise from north
             if aid[0] == "p":
-                p.pedestrians.append(
+                pedestrians.append(
                     Agent(aid, x, y, yaw, r[_SPEED], PEDESTRIAN_SIZE, PEDESTRIAN_SIZE)
                 )
             else:
@@ -607,59 +568,18 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
                 # SUMO reports the front bumper; our boxes are centred.
                 x -= 0.5 * length * math.cos(yaw)
                 y -= 0.5 * length * math.sin(yaw)
-                p.vehicles.append(Agent(aid, x, y, yaw, r[_SPEED], length, r[_WIDTH]))
-        self._project(p)
+                vehicles.append(Agent(aid, x, y, yaw, r[_SPEED], length, r[_WIDTH]))
+        p = perceive(
+            self._trip,
+            self.task,
+            st,
+            self.time,
+            (vehicles, pedestrians),
+            _light_state,
+            self._perception,
+        )
         self._update_visibility(p)
-
-        front = p.s + 0.5 * c.length
-        for k, stop in enumerate(route.stops):
-            served = stop.control == "stop" and k in self.served_stops
-            if stop.s >= front - 0.5 and not served and stop.control in ("light", "stop"):
-                p.next_stop = stop
-                if stop.control == "light":
-                    state = libsumo.trafficlight.getRedYellowGreenState(stop.tl)
-                    p.light_state = state[stop.link_index]
-                break
-        self.perception = p
-
-    def _project(self, p: Perception) -> None:
-        """Route coordinates of the agents near the ego, and the leader and pedestrian that
-        block the ego's path (their box overlaps the corridor swept by the ego's width)."""
-        assert self.route is not None
-        route, c = self.route, self.ego_cfg
-        agents = p.vehicles + p.pedestrians
-        if not agents:
-            return
-        lo = max(0, p.index - 30)
-        hi = min(len(route.xs), p.index + int(CONTEXT_RANGE / SPACING) + 1)
-        rx = self._route_xy[0, lo:hi]
-        ry = self._route_xy[1, lo:hi]
-        ax = np.asarray([a.x for a in agents])
-        ay = np.asarray([a.y for a in agents])
-        d2 = (ax[:, None] - rx[None, :]) ** 2 + (ay[:, None] - ry[None, :]) ** 2
-        nearest = np.argmin(d2, axis=1) + lo
-        last = len(route.xs) - 1
-        ego_front = p.s + 0.5 * c.length
-        # The ego's half-extent across the route grows with its heading error (in turns).
-        he = p.heading_error
-        ego_across = 0.5 * (c.length * abs(math.sin(he)) + c.width * abs(math.cos(he)))
-        for a, i in zip(agents, nearest.tolist(), strict=True):
-            h = route.headings[i]
-            dx, dy = a.x - route.xs[i], a.y - route.ys[i]
-            a.s = i * SPACING + dx * math.cos(h) + dy * math.sin(h)
-            a.lateral = -dx * math.sin(h) + dy * math.cos(h)
-            rel = a.yaw - h
-            ext_along = 0.5 * (a.length * abs(math.cos(rel)) + a.width * abs(math.sin(rel)))
-            ext_across = 0.5 * (a.length * abs(math.sin(rel)) + a.width * abs(math.cos(rel)))
-            if a.s - ext_along <= ego_front - 0.5 * c.length or i == lo or (i == hi - 1 < last):
-                continue  # behind the ego's centre, or beyond the projected window
-            gap = a.s - ext_along - ego_front
-            offset = abs(a.lateral - p.lateral)
-            if a.length == PEDESTRIAN_SIZE:
-                if offset < ego_across + 0.7 + ext_across and gap < p.pedestrian_gap:
-                    p.pedestrian, p.pedestrian_gap = a, max(0.0, gap)
-            elif offset < ego_across + 0.3 + ext_across and gap < p.leader_gap:
-                p.leader, p.leader_gap = a, max(0.0, gap)
+        self._perception = p
 
     def _update_visibility(self, p: Perception) -> None:
         """Drivers notice the ego at junctions only within their (hidden) visibility range:
@@ -679,7 +599,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _infractions(self, prev_front: float) -> list[str]:
         assert self.route is not None
-        p, st, c, task = self.perception, self.ego.state, self.ego_cfg, self.task
+        p, st, c = self.perception, self.ego.state, self.ego_cfg
         events: list[str] = []
         ego_box: Box = (st.x, st.y, st.yaw, c.length, c.width)
         reach = 0.5 * math.hypot(c.length, c.width)
@@ -699,15 +619,11 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
 
         front = p.s + 0.5 * c.length
         for k, stop in enumerate(self.route.stops):
-            in_zone = 0.0 <= stop.s - front <= task.stop_zone
-            if stop.control == "stop" and in_zone and st.speed <= task.stop_speed:
-                self.served_stops.add(k)
             if prev_front < stop.s <= front and abs(p.lateral) < 5.0:
                 if stop.control == "light":
-                    state = libsumo.trafficlight.getRedYellowGreenState(stop.tl)[stop.link_index]
-                    if state in RED_STATES:
+                    if _light_state(stop) in RED_STATES:
                         events.append("red_light")
-                elif stop.control == "stop" and k not in self.served_stops:
+                elif stop.control == "stop" and k not in p.served_stops:
                     events.append("stop_sign")
         return events
 
@@ -747,69 +663,6 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         }
         self._prev_steer_target = steer_target
         return terms
-
-    # ---------------------------------------------------------------------- observation
-
-    def _observation(self) -> np.ndarray:
-        assert self.route is not None
-        p, st, route, w = self.perception, self.ego.state, self.route, self.weather
-        rng = self.np_random
-        rng_max = w.perception_range
-        obs = list(OBS_DEFAULTS)
-        obs[0] = st.speed
-        distances: list[int] = []
-        if p.leader is not None and p.leader_gap <= rng_max:
-            h = route.headings[min(int(p.leader.s / SPACING), len(route.headings) - 1)]
-            obs[1] = p.leader_gap
-            obs[2] = p.leader.speed * math.cos(p.leader.yaw - h) - st.speed
-            distances.append(1)
-        if p.pedestrian is not None and p.pedestrian_gap <= rng_max:
-            h = route.headings[min(max(int(p.pedestrian.s / SPACING), 0), len(route.headings) - 1)]
-            obs[3] = p.pedestrian_gap
-            obs[4] = p.pedestrian.speed * math.cos(p.pedestrian.yaw - h) - st.speed
-            distances.append(3)
-        # Nearest vehicle per 90-degree sector of the ego frame: centre distance and range rate.
-        c, s = math.cos(st.yaw), math.sin(st.yaw)
-        evx, evy = st.speed * c, st.speed * s
-        nearest = [math.inf] * 4  # front, rear, left, right
-        for a in p.vehicles:
-            dx, dy = a.x - st.x, a.y - st.y
-            dist = math.hypot(dx, dy)
-            if dist > rng_max or dist <= 0.0:
-                continue
-            fx, fy = dx * c + dy * s, -dx * s + dy * c
-            sector = (0 if fx > 0 else 1) if abs(fx) >= abs(fy) else (2 if fy > 0 else 3)
-            if dist < nearest[sector]:
-                nearest[sector] = dist
-                rvx = a.speed * math.cos(a.yaw) - evx
-                rvy = a.speed * math.sin(a.yaw) - evy
-                obs[5 + 2 * sector] = dist
-                obs[6 + 2 * sector] = (dx * rvx + dy * rvy) / dist
-        distances += [5 + 2 * k for k in range(4) if nearest[k] < math.inf]
-        front = p.s + 0.5 * self.ego_cfg.length
-        if p.next_stop is not None:
-            dist = p.next_stop.s - front
-            if 0.0 <= dist + 0.5 <= rng_max:
-                if p.next_stop.control == "light" and p.light_state in STOP_SIGNAL_STATES:
-                    obs[13] = max(0.0, dist)
-                    distances.append(13)
-                elif p.next_stop.control == "stop":
-                    obs[14] = max(0.0, dist)
-                    distances.append(14)
-        obs[15] = p.heading_error
-        obs[16] = p.lateral
-        last = len(route.xs) - 1
-        for k in range(N_WAYPOINTS):
-            i = min(last, p.index + round((k + 1) * WAYPOINT_SPACING / SPACING))
-            dx, dy = route.xs[i] - st.x, route.ys[i] - st.y
-            obs[17 + 2 * k] = dx * c + dy * s
-            obs[18 + 2 * k] = -dx * s + dy * c
-        if w.observation_noise > 0.0 and distances:
-            noise = rng.normal(0.0, w.observation_noise, (len(distances), 2))
-            for i, (nd, nv) in zip(distances, noise.tolist(), strict=True):
-                obs[i] = min(D_MAX, max(0.0, obs[i] + nd))
-                obs[i + 1] = obs[i + 1] + 0.1 * nv if i < 13 else obs[i + 1]
-        return np.asarray(obs, dtype=np.float32)
 
     # -------------------------------------------------------------------------- metrics
 
@@ -856,6 +709,11 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._renderer is None or self._renderer.town != self.town_name:
             self._renderer = TopDownRenderer(self.town_name)
         return self._renderer.frame(self)
+
+
+def _light_state(stop: StopLine) -> str:
+    """The SUMO state char of the route's link at a light's stop line."""
+    return libsumo.trafficlight.getRedYellowGreenState(stop.tl)[stop.link_index]
 
 
 @functools.cache

@@ -20,8 +20,9 @@ import gymnasium as gym
 import numpy as np
 
 from unrest.envs.town.config import DT
-from unrest.envs.town.env import STOP_SIGNAL_STATES, Agent, TownEnv
+from unrest.envs.town.env import TownEnv
 from unrest.envs.town.geometry import wrap_angle
+from unrest.envs.town.perception import STOP_SIGNAL_STATES, Agent
 from unrest.envs.town.world import SPACING, StopLine
 
 

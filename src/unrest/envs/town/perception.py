@@ -1,0 +1,279 @@
+"""What the ego of ``unrest/Town-v0`` perceives each step, and the observation made of it.
+
+``perceive`` turns the ego's state and the agents SUMO reports around it into a frozen
+``Perception``: the ego on its route (arc length, lateral offset, heading error), the vehicles
+and pedestrians near it in route coordinates, the leader and the pedestrian in its path, the
+next light or stop sign, and the stop signs it has stood at. ``observe`` reads a noisy,
+range-limited subset of it (the 37 numbers of ``config.OBS_FIELDS``); the privileged expert and
+the renderer read all of it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from unrest.envs.town.config import (
+    D_MAX,
+    N_WAYPOINTS,
+    OBS_FIELDS,
+    WAYPOINT_SPACING,
+    EgoConfig,
+    TaskConfig,
+    Weather,
+)
+from unrest.envs.town.dynamics import EgoState
+from unrest.envs.town.geometry import Box, wrap_angle
+from unrest.envs.town.world import SPACING, Route, StopLine, TownMap
+
+CONTEXT_RANGE = 55.0  # m around the ego within which it perceives agents (> D_MAX)
+OBS_DEFAULTS = tuple(f[2] for f in OBS_FIELDS)
+PEDESTRIAN_SIZE = 0.5  # m, side of a pedestrian's square box
+STOP_SIGNAL_STATES = frozenset("rRuyY")  # observed as "red light ahead": the ego must stop
+
+
+@dataclass(slots=True)
+class Agent:
+    """A vehicle or pedestrian near the ego, in world and route coordinates.
+
+    The simulation makes new agents every step in world coordinates; ``perceive`` fills in
+    their route coordinates, and nothing changes them afterwards (a mutable class: a frozen
+    one costs a few microseconds an agent, in every step).
+    """
+
+    id: str
+    x: float  # m, box centre
+    y: float
+    yaw: float  # rad
+    speed: float  # m/s
+    length: float  # m
+    width: float  # m
+    s: float = math.nan  # m, route arc length of the nearest route point
+    lateral: float = math.inf  # m, signed offset from the route centreline (left positive)
+
+    @property
+    def box(self) -> Box:
+        return (self.x, self.y, self.yaw, self.length, self.width)
+
+
+@dataclass(frozen=True, eq=False)
+class Trip:
+    """What stays fixed over an episode: the town, the weather, the ego car and its route."""
+
+    town: TownMap
+    weather: Weather
+    ego: EgoConfig
+    route: Route
+    profile: tuple[float, ...]  # m/s per route point: ``world.speed_profile``
+    route_xy: np.ndarray = field(init=False, repr=False)  # (2, n) route points, vectorised
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "route_xy", np.asarray([self.route.xs, self.route.ys]))
+
+
+@dataclass(frozen=True, slots=True)
+class Perception:
+    """What the ego perceives at one step; the observation reads a noisy, range-limited
+    subset, the (privileged) expert and the renderer read all of it."""
+
+    trip: Trip
+    time: float  # s since the episode's start
+    ego: EgoState
+    s: float  # m, ego centre's route arc length
+    lateral: float  # m, left positive
+    heading_error: float  # rad, route heading - ego yaw
+    index: int  # route point nearest the ego
+    vehicles: tuple[Agent, ...]  # within CONTEXT_RANGE
+    pedestrians: tuple[Agent, ...]  # within CONTEXT_RANGE
+    leader: Agent | None
+    leader_gap: float  # m, bumper to bumper along the route (inf without a leader)
+    pedestrian: Agent | None
+    pedestrian_gap: float  # m, ego front bumper to the pedestrian along the route
+    next_stop: StopLine | None  # next light, or stop sign not served before this step
+    light_state: str  # SUMO state char of the ego's link at next_stop ("" if no light)
+    # Indices of route.stops whose stop sign the ego has stood at, this step included.
+    served_stops: frozenset[int]
+
+
+def perceive(
+    trip: Trip,
+    task: TaskConfig,
+    ego: EgoState,
+    time: float,
+    agents: tuple[list[Agent], list[Agent]],
+    light_state: Callable[[StopLine], str],
+    previous: Perception | None,
+) -> Perception:
+    """What the ego perceives now, among ``agents`` (the vehicles and the pedestrians within
+    ``CONTEXT_RANGE``, whose route coordinates are filled in here). ``previous`` is the last
+    step's perception, None at reset: the ego looks for its place on the route near its last
+    one, and the stop signs it has stood at carry over."""
+    route, c = trip.route, trip.ego
+    vehicles, pedestrians = agents
+    # Ego on the route: nearest resampled point in a forward window (the ego never reverses).
+    prev = previous.index if previous is not None else 0
+    # The ego moves at most 1.5 m per step (15 m/s); the window allows for drift.
+    lo, hi = max(0, prev - 3), min(len(route.xs), prev + 8)
+    best, best_d = prev, math.inf
+    for i in range(lo, hi):
+        d = (route.xs[i] - ego.x) ** 2 + (route.ys[i] - ego.y) ** 2
+        if d < best_d:
+            best, best_d = i, d
+    h = route.headings[best]
+    dx, dy = ego.x - route.xs[best], ego.y - route.ys[best]
+    along = dx * math.cos(h) + dy * math.sin(h)
+    s = min(route.length, max(0.0, best * SPACING + along))
+    lateral = -dx * math.sin(h) + dy * math.cos(h)
+    heading_error = wrap_angle(h - ego.yaw)
+    leader, leader_gap, pedestrian, pedestrian_gap = _in_path(
+        trip, vehicles + pedestrians, best, s, lateral, heading_error
+    )
+
+    front = s + 0.5 * c.length
+    served = previous.served_stops if previous is not None else frozenset()
+    next_stop, state = None, ""
+    for k, stop in enumerate(route.stops):
+        skip = stop.control == "stop" and k in served
+        if stop.s >= front - 0.5 and not skip and stop.control in ("light", "stop"):
+            next_stop = stop
+            if stop.control == "light":
+                state = light_state(stop)
+            break
+    # Standing in a stop zone serves the sign from the next step on; the ego's standing start
+    # at reset does not.
+    if previous is not None:
+        served = served | {
+            k
+            for k, stop in enumerate(route.stops)
+            if stop.control == "stop"
+            and 0.0 <= stop.s - front <= task.stop_zone
+            and ego.speed <= task.stop_speed
+        }
+    return Perception(
+        trip,
+        time,
+        ego,
+        s,
+        lateral,
+        heading_error,
+        best,
+        tuple(vehicles),
+        tuple(pedestrians),
+        leader,
+        leader_gap,
+        pedestrian,
+        pedestrian_gap,
+        next_stop,
+        state,
+        served,
+    )
+
+
+def _in_path(
+    trip: Trip, agents: list[Agent], index: int, s: float, lateral: float, heading_error: float
+) -> tuple[Agent | None, float, Agent | None, float]:
+    """Fills in the route coordinates of ``agents``, and returns the leader and the pedestrian
+    that block the ego's path (their box overlaps the corridor swept by the ego's width) with
+    their gaps: (leader, leader_gap, pedestrian, pedestrian_gap)."""
+    route, c = trip.route, trip.ego
+    leader, leader_gap = None, math.inf
+    pedestrian, pedestrian_gap = None, math.inf
+    if not agents:
+        return leader, leader_gap, pedestrian, pedestrian_gap
+    lo = max(0, index - 30)
+    hi = min(len(route.xs), index + int(CONTEXT_RANGE / SPACING) + 1)
+    rx = trip.route_xy[0, lo:hi]
+    ry = trip.route_xy[1, lo:hi]
+    ax = np.asarray([a.x for a in agents])
+    ay = np.asarray([a.y for a in agents])
+    d2 = (ax[:, None] - rx[None, :]) ** 2 + (ay[:, None] - ry[None, :]) ** 2
+    nearest = np.argmin(d2, axis=1) + lo
+    last = len(route.xs) - 1
+    ego_front = s + 0.5 * c.length
+    # The ego's half-extent across the route grows with its heading error (in turns).
+    he = heading_error
+    ego_across = 0.5 * (c.length * abs(math.sin(he)) + c.width * abs(math.cos(he)))
+    for a, i in zip(agents, nearest.tolist(), strict=True):
+        h = route.headings[i]
+        dx, dy = a.x - route.xs[i], a.y - route.ys[i]
+        a.s = i * SPACING + dx * math.cos(h) + dy * math.sin(h)
+        a.lateral = -dx * math.sin(h) + dy * math.cos(h)
+        rel = a.yaw - h
+        ext_along = 0.5 * (a.length * abs(math.cos(rel)) + a.width * abs(math.sin(rel)))
+        ext_across = 0.5 * (a.length * abs(math.sin(rel)) + a.width * abs(math.cos(rel)))
+        if a.s - ext_along <= ego_front - 0.5 * c.length or i == lo or (i == hi - 1 < last):
+            continue  # behind the ego's centre, or beyond the projected window
+        gap = a.s - ext_along - ego_front
+        offset = abs(a.lateral - lateral)
+        if a.length == PEDESTRIAN_SIZE:
+            if offset < ego_across + 0.7 + ext_across and gap < pedestrian_gap:
+                pedestrian, pedestrian_gap = a, max(0.0, gap)
+        elif offset < ego_across + 0.3 + ext_across and gap < leader_gap:
+            leader, leader_gap = a, max(0.0, gap)
+    return leader, leader_gap, pedestrian, pedestrian_gap
+
+
+def observe(p: Perception, rng: np.random.Generator) -> np.ndarray:
+    """The 37-number observation (``config.OBS_FIELDS``): objects beyond the weather's
+    perception range read as absent, and the weather's noise (drawn from ``rng``) is added to
+    the distances of present objects."""
+    st, route, w = p.ego, p.trip.route, p.trip.weather
+    rng_max = w.perception_range
+    obs = list(OBS_DEFAULTS)
+    obs[0] = st.speed
+    distances: list[int] = []
+    if p.leader is not None and p.leader_gap <= rng_max:
+        h = route.headings[min(int(p.leader.s / SPACING), len(route.headings) - 1)]
+        obs[1] = p.leader_gap
+        obs[2] = p.leader.speed * math.cos(p.leader.yaw - h) - st.speed
+        distances.append(1)
+    if p.pedestrian is not None and p.pedestrian_gap <= rng_max:
+        h = route.headings[min(max(int(p.pedestrian.s / SPACING), 0), len(route.headings) - 1)]
+        obs[3] = p.pedestrian_gap
+        obs[4] = p.pedestrian.speed * math.cos(p.pedestrian.yaw - h) - st.speed
+        distances.append(3)
+    # Nearest vehicle per 90-degree sector of the ego frame: centre distance and range rate.
+    c, s = math.cos(st.yaw), math.sin(st.yaw)
+    evx, evy = st.speed * c, st.speed * s
+    nearest = [math.inf] * 4  # front, rear, left, right
+    for a in p.vehicles:
+        dx, dy = a.x - st.x, a.y - st.y
+        dist = math.hypot(dx, dy)
+        if dist > rng_max or dist <= 0.0:
+            continue
+        fx, fy = dx * c + dy * s, -dx * s + dy * c
+        sector = (0 if fx > 0 else 1) if abs(fx) >= abs(fy) else (2 if fy > 0 else 3)
+        if dist < nearest[sector]:
+            nearest[sector] = dist
+            rvx = a.speed * math.cos(a.yaw) - evx
+            rvy = a.speed * math.sin(a.yaw) - evy
+            obs[5 + 2 * sector] = dist
+            obs[6 + 2 * sector] = (dx * rvx + dy * rvy) / dist
+    distances += [5 + 2 * k for k in range(4) if nearest[k] < math.inf]
+    front = p.s + 0.5 * p.trip.ego.length
+    if p.next_stop is not None:
+        dist = p.next_stop.s - front
+        if 0.0 <= dist + 0.5 <= rng_max:
+            if p.next_stop.control == "light" and p.light_state in STOP_SIGNAL_STATES:
+                obs[13] = max(0.0, dist)
+                distances.append(13)
+            elif p.next_stop.control == "stop":
+                obs[14] = max(0.0, dist)
+                distances.append(14)
+    obs[15] = p.heading_error
+    obs[16] = p.lateral
+    last = len(route.xs) - 1
+    for k in range(N_WAYPOINTS):
+        i = min(last, p.index + round((k + 1) * WAYPOINT_SPACING / SPACING))
+        dx, dy = route.xs[i] - st.x, route.ys[i] - st.y
+        obs[17 + 2 * k] = dx * c + dy * s
+        obs[18 + 2 * k] = -dx * s + dy * c
+    if w.observation_noise > 0.0 and distances:
+        noise = rng.normal(0.0, w.observation_noise, (len(distances), 2))
+        for i, (nd, nv) in zip(distances, noise.tolist(), strict=True):
+            obs[i] = min(D_MAX, max(0.0, obs[i] + nd))
+            obs[i + 1] = obs[i + 1] + 0.1 * nv if i < 13 else obs[i + 1]
+    return np.asarray(obs, dtype=np.float32)
