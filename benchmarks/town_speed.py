@@ -72,7 +72,7 @@ def raw_speed(town: str, steps: int, seed: int) -> tuple[float, float, float]:
             if k % 10 == 0:
                 present = libsumo.vehicle.getIDCount() - 1
                 for _ in range(env.traffic.vehicles - present):
-                    env._spawn_vehicle(ego)
+                    env.sim.spawn_vehicle(ego)
             if k % 100 == 0:
                 vehicles += libsumo.vehicle.getIDCount() - 1
         rates = _rates(steps, time.perf_counter() - wall, time.process_time() - cpu)

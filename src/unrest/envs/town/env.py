@@ -29,20 +29,12 @@ second one raises at reset); parallel environments are processes.
 
 from __future__ import annotations
 
-import contextlib
-import functools
-import itertools
 import math
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gymnasium as gym
-import libsumo
 import numpy as np
-import sumo
 
 from unrest.envs.town.config import (
     DT,
@@ -70,8 +62,6 @@ from unrest.envs.town.geometry import (
     wrap_angle,
 )
 from unrest.envs.town.perception import (
-    CONTEXT_RANGE,
-    PEDESTRIAN_SIZE,
     STOP_SIGNAL_STATES,
     Agent,
     Perception,
@@ -79,29 +69,17 @@ from unrest.envs.town.perception import (
     observe,
     perceive,
 )
+from unrest.envs.town.sumo import Simulation, light_state
 from unrest.envs.town.world import (
     SPACING,
-    Lane,
     Route,
-    StopLine,
     TownMap,
     load_map,
-    net_path,
     plan_route,
-    random_edge_walk,
     route_from_edges,
 )
 
-_C = libsumo.constants
-_POSITION, _SPEED, _ANGLE = _C.VAR_POSITION, _C.VAR_SPEED, _C.VAR_ANGLE
-_LENGTH, _WIDTH = _C.VAR_LENGTH, _C.VAR_WIDTH
-_VARS = [_POSITION, _SPEED, _ANGLE, _LENGTH, _WIDTH]
-_PERSON_VARS = [_POSITION, _SPEED, _ANGLE]
-EGO = "ego"
 RED_STATES = frozenset("rRu")  # crossing the stop line on these is running a red light
-
-# The open simulation of this process (libsumo holds one), or None.
-_ACTIVE: TownEnv | None = None
 
 
 @dataclass
@@ -112,11 +90,6 @@ class EpisodeStats:
     last_progress_time: float = 0.0
     infractions: dict[str, int] = field(default_factory=dict)
     termination: str = ""
-
-
-def lerp(bounds: tuple[float, float], t: float) -> float:
-    """The point ``t`` (clipped to [0, 1]) of the way from ``bounds[0]`` to ``bounds[1]``."""
-    return bounds[0] + (bounds[1] - bounds[0]) * min(1.0, max(0.0, t))
 
 
 def _default_route_cfg(route_length: tuple[float, float] | None) -> RouteConfig:
@@ -186,9 +159,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
             np.array([c.max_steer, c.max_speed], dtype=np.float32),
             dtype=np.float32,
         )
-        self._tmpdir = tempfile.mkdtemp(prefix="unrest-town-")
-        self._running = False
-        self._move_pending = False  # a moveToXY was sent and no step has executed it yet
+        self.sim = Simulation(self.ego_cfg, self.traffic)
         # Episode state, set by reset().
         self.town_name = towns[0]
         self.weather: Weather = WEATHERS[weathers[0]]
@@ -199,106 +170,21 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self.stats = EpisodeStats()
         self.time = 0.0
         self.max_time = 0.0
-        self._driver_visibility: list[float] = []
-        self._vehicle_type: dict[str, int] = {}
-        self._ignoring: dict[str, bool] = {}
-        self._spawned = 0
-        self._persons = 0
         self._prev_steer_target = 0.0
         self._renderer: Any = None
         self.caption = ""  # drawn under rendered frames; see set_caption
         self.profile: list[float] = []  # m/s per route point, see speed_profile
         self._paved = paved_raster(self.town_name)
 
-    # ----------------------------------------------------------------------- simulation
-
-    def _sumo_args(self, seed: int, types_file: str) -> list[str]:
-        return [
-            "-n", net_path(self.town_name),
-            "-a", types_file,
-            "--step-length", str(DT),
-            "--seed", str(seed),
-            "--no-step-log", "--no-warnings",
-            "--collision.action", "none",  # the ego's collisions are ours; SUMO's cars do not crash
-            "--time-to-teleport", "60",  # resolves rare gridlocks of background traffic
-            "--pedestrian.model", "striping",
-            "--default.speeddev", "0",  # speed factors are drawn per driver type below
-        ]  # fmt: skip
-
-    def _write_types(self, path: str) -> None:
-        """Per-episode driver types (hidden from the ego), one per vehicle slot: aggressiveness
-        a ~ U(0,1) drives the attributes, with independent jitter so types are not 1-D."""
-        tc, w, rng = self.traffic, self.weather, self.np_random
-        n = max(1, 2 * tc.vehicles)
-        lines = ["<additional>"]
-        self._driver_visibility = []
-        for k in range(n):
-            a = float(rng.uniform())
-            j = rng.uniform(-0.15, 0.15, 5)
-            speed_factor = lerp(tc.speed_factor, a + j[0])
-            visibility = lerp(tc.visibility, 1.0 - a + j[1]) * w.visibility_scale
-            tau = lerp(tc.tau, 1.0 - a + j[2])
-            min_gap = lerp(tc.min_gap, 1.0 - a + j[3])
-            ignore = lerp(tc.ignore_foe_prob, a * a + j[4])
-            sigma = min(1.0, lerp(tc.sigma, float(rng.uniform())) + w.imperfection)
-            self._driver_visibility.append(visibility)
-            lines.append(
-                f'<vType id="d{k}" speedFactor="{speed_factor:.3f}" tau="{tau:.3f}" '
-                f'minGap="{min_gap:.3f}" sigma="{sigma:.3f}" impatience="{a:.3f}" '
-                f'decel="{tc.decel * w.friction:.3f}" '
-                f'emergencyDecel="{tc.emergency_decel * w.friction:.3f}" '
-                f'jmIgnoreFoeProb="{ignore:.3f}" jmIgnoreFoeSpeed="8.0"/>'
-            )
-        c = self.ego_cfg
-        lines.append(
-            f'<vType id="ego_t" length="{c.length}" width="{c.width}" minGap="0.5" '
-            f'decel="{c.max_decel * w.friction:.2f}" color="1,0,0"/>'
-        )
-        lines.append("</additional>")
-        with open(path, "w") as f:
-            f.write("\n".join(lines))
-
-    def _start(self, seed: int) -> None:
-        global _ACTIVE
-        if _ACTIVE is not None and _ACTIVE is not self:
-            raise RuntimeError(
-                "another TownEnv holds this process's SUMO simulation (libsumo runs one per "
-                "process): close it first, or run environments in separate processes"
-            )
-        os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
-        os.makedirs(self._tmpdir, exist_ok=True)  # close() removes it; a reset may follow
-        types_file = os.path.join(self._tmpdir, "types.add.xml")
-        self._write_types(types_file)
-        args = self._sumo_args(seed, types_file)
-        if self._running:
-            libsumo.load(args)
-        else:
-            libsumo.start(["sumo", *args])
-            self._running = True
-            _ACTIVE = self
-
     def close(self) -> None:
-        global _ACTIVE
-        if self._running:
-            self._running = False
-            if _ACTIVE is self:
-                _ACTIVE = None
-            if self._move_pending:
-                # A moveToXY that no step has executed outlives libsumo.close() and crashes the
-                # process's next simulation (libsumo 1.28): execute it first.
-                self._move_pending = False
-                with contextlib.suppress(libsumo.TraCIException):
-                    libsumo.simulationStep()
-            libsumo.close()
-        if self._renderer is not None:
-            self._renderer = None
-        shutil.rmtree(self._tmpdir, ignore_errors=True)
+        self.sim.close()
+        self._renderer = None
         super().close()
 
     @property
     def running(self) -> bool:
         """Whether this env holds an open SUMO simulation."""
-        return self._running
+        return self.sim.running
 
     @property
     def perception(self) -> Perception:
@@ -312,70 +198,14 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         """Indices of route.stops whose stop sign the ego has stood at."""
         return self.perception.served_stops
 
-    # --------------------------------------------------------------------------- traffic
+    # The hidden driver types, which tests check the drivers' visibility of the ego against.
+    @property
+    def _driver_visibility(self) -> list[float]:
+        return self.sim.driver_visibility
 
-    def _lane_point(self, lane_id: str, pos: float) -> tuple[float, float]:
-        shape = self.map.lanes[lane_id].shape
-        left = pos
-        for a, b in itertools.pairwise(shape):
-            d = math.dist(a, b)
-            if left <= d or b == shape[-1]:
-                t = min(1.0, left / d) if d > 0 else 0.0
-                return (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))
-            left -= d
-        return shape[-1]
-
-    def _spawn_vehicle(self, far_from: tuple[float, float]) -> None:
-        rng = self.np_random
-        for _ in range(20):
-            edges = random_edge_walk(self.map, rng, 300.0, 1500.0)
-            lanes = self.map.edges[edges[0]][2]
-            lane = lanes[int(rng.integers(len(lanes)))]
-            length = self.map.lanes[lane].length
-            pos = float(rng.uniform(0.0, max(0.0, length - 6.0)))
-            p = self._lane_point(lane, pos)
-            if math.dist(p, far_from) >= self.traffic.spawn_clearance:
-                break
-        else:
-            return  # no free spot this time; the count is topped up at the next arrival
-        vid = f"v{self._spawned}"
-        kind = self._spawned % len(self._driver_visibility)
-        self._spawned += 1
-        libsumo.route.add(f"r_{vid}", edges)
-        libsumo.vehicle.add(
-            vid,
-            f"r_{vid}",
-            typeID=f"d{kind}",
-            depart="now",
-            departLane=str(self.map.lanes[lane].index),
-            departPos=f"{pos:.2f}",
-            departSpeed="max",
-        )
-        self._vehicle_type[vid] = kind
-
-    def _spawn_pedestrian(self, far_from: tuple[float, float]) -> None:
-        rng = self.np_random
-        sidewalks = _sidewalks(self.town_name)
-        if len(sidewalks) < 2:
-            return
-        for _ in range(20):
-            i, j = rng.integers(len(sidewalks), size=2)
-            sidewalk, b = sidewalks[int(i)], sidewalks[int(j)].edge
-            a = sidewalk.edge
-            pos = float(rng.uniform(0.0, sidewalk.length))
-            if a != b and math.dist(self._lane_point(sidewalk.id, pos), far_from) >= 15.0:
-                break
-        else:
-            return  # retried at the next pedestrian top-up
-        stages = libsumo.simulation.findIntermodalRoute(a, b, modes="")
-        if not stages:
-            return
-        pid = f"p{self._persons}"
-        self._persons += 1
-        libsumo.person.add(pid, a, pos, depart=-3)
-        for st in stages:
-            libsumo.person.appendStage(pid, st)
-        libsumo.person.setSpeed(pid, float(rng.uniform(*self.traffic.walk_speed)))
+    @property
+    def _vehicle_type(self) -> dict[str, int]:
+        return self.sim.vehicle_type
 
     # ------------------------------------------------------------------------ gym API
 
@@ -397,7 +227,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         weather = options.get("weather", self.weathers[int(rng.integers(len(self.weathers)))])
         self.weather = WEATHERS[weather]
         self.map = load_map(self.town_name)
-        self._start(int(rng.integers(2**31 - 1)))
+        self.sim.start(self.map, self.weather, int(rng.integers(2**31 - 1)), rng)
         if "route" in options:
             self.route = route_from_edges(self.map, list(options["route"]), self.route_cfg)
         else:
@@ -412,40 +242,10 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self.stats = EpisodeStats()
         self.time = 0.0
         self.max_time = route.length / self.task.min_mean_speed + self.task.time_slack
-        self._vehicle_type, self._ignoring = {}, {}
-        self._spawned, self._persons = 0, 0
         self._prev_steer_target = 0.0
-
-        first_lane = self.map.lanes[route.lanes[0]]
-        libsumo.route.add("r_ego", list(route.edges))
-        libsumo.vehicle.add(
-            EGO,
-            "r_ego",
-            typeID="ego_t",
-            depart="now",
-            departLane=str(first_lane.index),
-            departPos=f"{self.route_cfg.start_offset + 0.5 * self.ego_cfg.length:.2f}",
-            departSpeed="0",
-        )
-        traffic = options.get("traffic", True)
-        start = (route.xs[0], route.ys[0])
-        if traffic:
-            for _ in range(self.traffic.vehicles):
-                self._spawn_vehicle(start)
-            for _ in range(self.traffic.pedestrians):
-                self._spawn_pedestrian(start)
-        libsumo.simulationStep()
-        libsumo.vehicle.setSpeedMode(EGO, 0)
-        libsumo.vehicle.setLaneChangeMode(EGO, 0)
-        libsumo.vehicle.subscribeContext(EGO, _C.CMD_GET_VEHICLE_VARIABLE, CONTEXT_RANGE, _VARS)
-        libsumo.vehicle.subscribeContext(
-            EGO, _C.CMD_GET_PERSON_VARIABLE, CONTEXT_RANGE, _PERSON_VARS
-        )
-        self._traffic_on = traffic
-        self._place_ego()
-        libsumo.simulationStep()
-        self._move_pending = False
-        self._perceive()
+        depart = self.route_cfg.start_offset + 0.5 * self.ego_cfg.length
+        agents = self.sim.add_ego(route, depart, self.ego.state, options.get("traffic", True))
+        self._perceive(agents)
         return observe(self.perception, rng), {
             "revealed": False,
             "town": self.town_name,
@@ -453,29 +253,13 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         }
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._perception is None or not self._running:
+        if self._perception is None or not self.sim.running:
             raise RuntimeError("call reset() before step()")
         try:
             return self._step(action)
         except BaseException:
             self.close()
             raise
-
-    def _place_ego(self) -> None:
-        st, half = self.ego.state, 0.5 * self.ego_cfg.length
-        fx, fy = st.x + half * math.cos(st.yaw), st.y + half * math.sin(st.yaw)
-        angle = (90.0 - math.degrees(st.yaw)) % 360.0
-        # keepRoute=2: mapped onto whatever lane it is on, so that traffic there sees it.
-        # (Mixing in the cheaper keepRoute=1 fails: a keepRoute=2 move may replace the ego's
-        # SUMO route, after which route-bound mapping finds no road.)
-        try:
-            # Searching lanes within 8 m instead of SUMO's default 100 m makes the mapping
-            # about a fifth cheaper in the larger towns; farther from every lane (off the road
-            # already) the wide search runs.
-            libsumo.vehicle.moveToXY(EGO, "", 0, fx, fy, angle, keepRoute=2, matchThreshold=8.0)
-        except libsumo.TraCIException:
-            libsumo.vehicle.moveToXY(EGO, "", 0, fx, fy, angle, keepRoute=2)
-        self._move_pending = True
 
     def _step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         assert self.route is not None
@@ -485,23 +269,17 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         speed_target = min(self.ego_cfg.max_speed, max(0.0, float(action[1])))
         prev_front = self.perception.s + 0.5 * self.ego_cfg.length
         self.ego.step(steer_target, speed_target)
-        self._place_ego()
-        # simulation.step, not simulationStep: the latter's Python step-listener hook costs
-        # about 10 us a step and we register no listeners.
-        libsumo.simulation.step()
-        self._move_pending = False
+        agents = self.sim.step(self.ego.state)
         self.time += DT
         self.stats.steps += 1
-        # SUMO teleports a vehicle that has stood still for --time-to-teleport (60 s, sooner
-        # than our blocked_time): the ego leaves the simulation, and the episode ends there,
-        # blocked, on the last perception (with the ego's own state and the clock moved on).
-        if EGO in libsumo.simulation.getStartingTeleportIDList():
+        # SUMO lost the ego (teleported for standing still 60 s, sooner than our blocked_time):
+        # the episode ends there, blocked, on the last perception (with the ego's own state
+        # and the clock moved on).
+        if agents is None:
             events = ["blocked"]
             self._perception = replace(self.perception, ego=self.ego.state, time=self.time)
         else:
-            if self._traffic_on:
-                self._maintain_traffic()
-            self._perceive()
+            self._perceive(agents)
             events = self._infractions(prev_front)
         p = self.perception
 
@@ -533,67 +311,18 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
             info.update(self.episode_metrics())
         return observe(p, self.np_random), reward, terminated, truncated, info
 
-    def _maintain_traffic(self) -> None:
-        """Every second, top the vehicles (ego excluded, waiting insertions included) and the
-        pedestrians up to their counts."""
-        if self.stats.steps % 10 == 0:
-            ego = (self.ego.state.x, self.ego.state.y)
-            present = (
-                libsumo.vehicle.getIDCount() - 1 + len(libsumo.simulation.getPendingVehicles())
-            )
-            for _ in range(max(0, self.traffic.vehicles - present)):
-                self._spawn_vehicle(ego)
-            missing = self.traffic.pedestrians - libsumo.person.getIDCount()
-            for _ in range(max(0, missing)):
-                self._spawn_pedestrian(ego)
-
     # ------------------------------------------------------------------------ perception
 
-    def _perceive(self) -> None:
-        st = self.ego.state
-        vehicles: list[Agent] = []
-        pedestrians: list[Agent] = []
-        results = libsumo.vehicle.getContextSubscriptionResults(EGO)
-        for aid, r in results.items():
-            if aid == EGO:
-                continue
-            x, y = r[_POSITION]
-            yaw = math.radians(90.0 - r[_ANGLE])  # SUMO: degrees clockwise from north
-            if aid[0] == "p":
-                pedestrians.append(
-                    Agent(aid, x, y, yaw, r[_SPEED], PEDESTRIAN_SIZE, PEDESTRIAN_SIZE)
-                )
-            else:
-                length = r[_LENGTH]
-                # SUMO reports the front bumper; our boxes are centred.
-                x -= 0.5 * length * math.cos(yaw)
-                y -= 0.5 * length * math.sin(yaw)
-                vehicles.append(Agent(aid, x, y, yaw, r[_SPEED], length, r[_WIDTH]))
-        p = perceive(
+    def _perceive(self, agents: tuple[list[Agent], list[Agent]]) -> None:
+        self._perception = perceive(
             self._trip,
             self.task,
-            st,
+            self.ego.state,
             self.time,
-            (vehicles, pedestrians),
-            _light_state,
+            agents,
+            light_state,
             self._perception,
         )
-        self._update_visibility(p)
-        self._perception = p
-
-    def _update_visibility(self, p: Perception) -> None:
-        """Drivers notice the ego at junctions only within their (hidden) visibility range:
-        farther away, SUMO's junction model ignores it (``junctionModel.ignoreIDs``), so
-        short-sighted drivers enter junctions in front of the ego."""
-        st = self.ego.state
-        for a in p.vehicles:
-            kind = self._vehicle_type.get(a.id)
-            if kind is None:
-                continue
-            ignore = math.hypot(a.x - st.x, a.y - st.y) > self._driver_visibility[kind]
-            if self._ignoring.get(a.id, False) != ignore:
-                libsumo.vehicle.setParameter(a.id, "junctionModel.ignoreIDs", EGO if ignore else "")
-                self._ignoring[a.id] = ignore
 
     # ------------------------------------------------------------------- rules, reward
 
@@ -621,7 +350,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         for k, stop in enumerate(self.route.stops):
             if prev_front < stop.s <= front and abs(p.lateral) < 5.0:
                 if stop.control == "light":
-                    if _light_state(stop) in RED_STATES:
+                    if light_state(stop) in RED_STATES:
                         events.append("red_light")
                 elif stop.control == "stop" and k not in p.served_stops:
                     events.append("stop_sign")
@@ -709,20 +438,6 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._renderer is None or self._renderer.town != self.town_name:
             self._renderer = TopDownRenderer(self.town_name)
         return self._renderer.frame(self)
-
-
-def _light_state(stop: StopLine) -> str:
-    """The SUMO state char of the route's link at a light's stop line."""
-    return libsumo.trafficlight.getRedYellowGreenState(stop.tl)[stop.link_index]
-
-
-@functools.cache
-def _sidewalks(town: str) -> tuple[Lane, ...]:
-    """Sidewalk lanes of a town, in id order (where pedestrians start and end)."""
-    town_map = load_map(town)
-    return tuple(
-        town_map.lanes[k] for k in sorted(town_map.lanes) if town_map.lanes[k].kind == "sidewalk"
-    )
 
 
 def speed_profile(route: Route, lat_accel: float, decel: float) -> list[float]:
