@@ -1,24 +1,23 @@
 """``unrest/Town-v0``: the paper's driving task (App. D) on SUMO.
 
-The ego is a kinematic bicycle integrated here (``dynamics.Bicycle``); every step it is placed
-into SUMO with ``moveToXY`` so that the simulated traffic reacts to it, then SUMO advances
-0.1 s. Collisions, traffic-rule violations, route progress, the observation, the reward and
-the CARLA-leaderboard metrics are computed here from SUMO's vehicle and pedestrian states.
+The ego is a kinematic bicycle (``dynamics.Bicycle``) driving through SUMO's traffic
+(``sumo.py``); each step the env moves it, advances SUMO 0.1 s, perceives (``perception.py``)
+and judges the step (``rules.py``).
 
 Action (2,): target steering angle [rad, positive left, |.| <= 0.6], target speed [m/s, 0-15].
 Observation (37,): ``config.OBS_FIELDS`` lists the fields in order with units and defaults.
 Reward: the paper's five terms, named in ``info["reward_terms"]``: r_speed = 1 - |v - v_desired|
-/ 15 (``TownEnv.desired_speed``), r_position = -0.5 |lateral offset|, r_rotation = -|heading
+/ 15 (``rules.desired_speed``), r_position = -0.5 |lateral offset|, r_rotation = -|heading
 error|, r_action = -0.1 when the target steering changes by more than 0.01 rad, r_terminal = +10
 at the destination and -10 at a collision, red light or stop sign (0 when the route is left,
 the ego is blocked or time runs out: no rule was broken).
 
 Episode ends (terminated): destination, any collision (oriented boxes against vehicles and
 pedestrians, the latter only while the ego moves; a box corner off the paved area is a static
-collision), crossing a stop line on
-red, crossing a stop line without having stood (<= 0.5 m/s within 8 m before it), more than
-30 m from the route, no 0.5 m of progress for 90 s. Truncated: route length / 2 m/s + 60 s.
-The last step's info holds the leaderboard metrics (``TownEnv.episode_metrics``).
+collision), crossing a stop line on red, crossing a stop line without having stood (<= 0.5 m/s
+within 8 m before it), more than 30 m from the route, no 0.5 m of progress for 90 s.
+Truncated: route length / 2 m/s + 60 s. The last step's info holds the leaderboard metrics
+(``rules.Referee.episode_metrics``).
 
 ``info["revealed"]`` is always False: the hidden driver types never become known to the ego
 at a single step, so the town has no moment of revelation.
@@ -29,8 +28,7 @@ second one raises at reset); parallel environments are processes.
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from typing import Any
 
 import gymnasium as gym
@@ -39,7 +37,6 @@ import numpy as np
 from unrest.envs.town.config import (
     DT,
     OBS_DIM,
-    PENALTY,
     TEST_TOWNS,
     TEST_WEATHERS,
     TOWNS,
@@ -53,43 +50,10 @@ from unrest.envs.town.config import (
     Weather,
 )
 from unrest.envs.town.dynamics import Bicycle
-from unrest.envs.town.geometry import (
-    Box,
-    box_corners,
-    boxes_overlap,
-    off_paved,
-    paved_raster,
-    wrap_angle,
-)
-from unrest.envs.town.perception import (
-    STOP_SIGNAL_STATES,
-    Agent,
-    Perception,
-    Trip,
-    observe,
-    perceive,
-)
+from unrest.envs.town.perception import Perception, Trip, observe, perceive
+from unrest.envs.town.rules import EpisodeStats, Referee, speed_profile
 from unrest.envs.town.sumo import Simulation, light_state
-from unrest.envs.town.world import (
-    SPACING,
-    Route,
-    TownMap,
-    load_map,
-    plan_route,
-    route_from_edges,
-)
-
-RED_STATES = frozenset("rRu")  # crossing the stop line on these is running a red light
-
-
-@dataclass
-class EpisodeStats:
-    steps: int = 0
-    episode_return: float = 0.0
-    best_s: float = 0.0
-    last_progress_time: float = 0.0
-    infractions: dict[str, int] = field(default_factory=dict)
-    termination: str = ""
+from unrest.envs.town.world import Route, TownMap, load_map, plan_route, route_from_edges
 
 
 def _default_route_cfg(route_length: tuple[float, float] | None) -> RouteConfig:
@@ -167,14 +131,9 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self.route: Route | None = None
         self.ego = Bicycle(self.ego_cfg, 1.0, np.random.default_rng(0))
         self._perception: Perception | None = None
-        self.stats = EpisodeStats()
-        self.time = 0.0
-        self.max_time = 0.0
-        self._prev_steer_target = 0.0
+        self._referee: Referee | None = None
         self._renderer: Any = None
         self.caption = ""  # drawn under rendered frames; see set_caption
-        self.profile: list[float] = []  # m/s per route point, see speed_profile
-        self._paved = paved_raster(self.town_name)
 
     def close(self) -> None:
         self.sim.close()
@@ -197,6 +156,18 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
     def served_stops(self) -> frozenset[int]:
         """Indices of route.stops whose stop sign the ego has stood at."""
         return self.perception.served_stops
+
+    @property
+    def time(self) -> float:
+        """s since the episode's start."""
+        return self.perception.time
+
+    @property
+    def stats(self) -> EpisodeStats:
+        """The running record of the episode (``rules.EpisodeStats``)."""
+        if self._referee is None:
+            raise RuntimeError("call reset() first")
+        return self._referee.stats
 
     # The hidden driver types, which tests check the drivers' visibility of the ego against.
     @property
@@ -227,202 +198,57 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         weather = options.get("weather", self.weathers[int(rng.integers(len(self.weathers)))])
         self.weather = WEATHERS[weather]
         self.map = load_map(self.town_name)
+        self._perception = None
         self.sim.start(self.map, self.weather, int(rng.integers(2**31 - 1)), rng)
         if "route" in options:
             self.route = route_from_edges(self.map, list(options["route"]), self.route_cfg)
         else:
             self.route = plan_route(self.map, rng, self.route_cfg)
-        route = self.route
-        self.profile = speed_profile(route, self.task.curve_lat_accel, self.task.comfort_decel)
-        self._trip = Trip(self.map, self.weather, self.ego_cfg, route, tuple(self.profile))
-        self._paved = paved_raster(self.town_name)
+        route, task = self.route, self.task
+        profile = speed_profile(route, task.curve_lat_accel, task.comfort_decel)
+        trip = Trip(self.map, self.weather, self.ego_cfg, route, tuple(profile))
         self.ego = Bicycle(self.ego_cfg, self.weather.friction, rng)
         self.ego.reset(route.xs[0], route.ys[0], route.headings[0])
-        self._perception = None
-        self.stats = EpisodeStats()
-        self.time = 0.0
-        self.max_time = route.length / self.task.min_mean_speed + self.task.time_slack
-        self._prev_steer_target = 0.0
+        self._referee = Referee(trip, task)
         depart = self.route_cfg.start_offset + 0.5 * self.ego_cfg.length
         agents = self.sim.add_ego(route, depart, self.ego.state, options.get("traffic", True))
-        self._perceive(agents)
-        return observe(self.perception, rng), {
-            "revealed": False,
-            "town": self.town_name,
-            "weather": weather,
-        }
+        p = perceive(trip, task, self.ego.state, 0.0, agents, light_state, None)
+        self._perception = p
+        return observe(p, rng), {"revealed": False, "town": self.town_name, "weather": weather}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._perception is None or not self.sim.running:
+        if self._perception is None or self._referee is None or not self.sim.running:
             raise RuntimeError("call reset() before step()")
         try:
-            return self._step(action)
+            return self._step(action, self._perception, self._referee)
         except BaseException:
             self.close()
             raise
 
-    def _step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        assert self.route is not None
-        route, task = self.route, self.task
-        max_steer = self.ego_cfg.max_steer
-        steer_target = min(max_steer, max(-max_steer, float(action[0])))
-        speed_target = min(self.ego_cfg.max_speed, max(0.0, float(action[1])))
-        prev_front = self.perception.s + 0.5 * self.ego_cfg.length
+    def _step(
+        self, action: np.ndarray, previous: Perception, referee: Referee
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        c = self.ego_cfg
+        steer_target = min(c.max_steer, max(-c.max_steer, float(action[0])))
+        speed_target = min(c.max_speed, max(0.0, float(action[1])))
         self.ego.step(steer_target, speed_target)
         agents = self.sim.step(self.ego.state)
-        self.time += DT
-        self.stats.steps += 1
-        # SUMO lost the ego (teleported for standing still 60 s, sooner than our blocked_time):
-        # the episode ends there, blocked, on the last perception (with the ego's own state
-        # and the clock moved on).
+        time = previous.time + DT
         if agents is None:
+            # SUMO lost the ego (teleported for standing still 60 s, sooner than our
+            # blocked_time): the episode ends there, blocked, on the last perception (with the
+            # ego's own state and the clock moved on).
+            p = replace(previous, ego=self.ego.state, time=time)
             events = ["blocked"]
-            self._perception = replace(self.perception, ego=self.ego.state, time=self.time)
         else:
-            self._perceive(agents)
-            events = self._infractions(prev_front)
-        p = self.perception
-
-        if p.s > self.stats.best_s + task.progress_epsilon:
-            self.stats.best_s = p.s
-            self.stats.last_progress_time = self.time
-        arrived = p.s >= route.length - 1.0
-        if abs(p.lateral) > task.max_route_deviation:
-            events.append("route_deviation")
-        if (
-            self.time - self.stats.last_progress_time > task.blocked_time
-            and "blocked" not in events
-        ):
-            events.append("blocked")
-        for e in events:
-            self.stats.infractions[e] = self.stats.infractions.get(e, 0) + 1
-        violation = any(e in PENALTY for e in events)
-        terminated = arrived or bool(events)
-        truncated = not terminated and self.time >= self.max_time
-
-        terms = self._reward_terms(steer_target, arrived, violation)
-        reward = float(sum(terms.values()))
-        self.stats.episode_return += reward
-        info: dict[str, Any] = {"revealed": False, "reward_terms": terms, "events": events}
-        if terminated or truncated:
-            self.stats.termination = (
-                "destination" if arrived else (events[0] if events else "time_limit")
+            p = perceive(
+                previous.trip, self.task, self.ego.state, time, agents, light_state, previous
             )
-            info.update(self.episode_metrics())
-        return observe(p, self.np_random), reward, terminated, truncated, info
-
-    # ------------------------------------------------------------------------ perception
-
-    def _perceive(self, agents: tuple[list[Agent], list[Agent]]) -> None:
-        self._perception = perceive(
-            self._trip,
-            self.task,
-            self.ego.state,
-            self.time,
-            agents,
-            light_state,
-            self._perception,
-        )
-
-    # ------------------------------------------------------------------- rules, reward
-
-    def _infractions(self, prev_front: float) -> list[str]:
-        assert self.route is not None
-        p, st, c = self.perception, self.ego.state, self.ego_cfg
-        events: list[str] = []
-        ego_box: Box = (st.x, st.y, st.yaw, c.length, c.width)
-        reach = 0.5 * math.hypot(c.length, c.width)
-        for a in p.vehicles:
-            near = math.hypot(a.x - st.x, a.y - st.y) < reach + 0.5 * math.hypot(a.length, a.width)
-            if near and boxes_overlap(ego_box, a.box):
-                events.append("collision_vehicle")
-                break
-        # A walker stepping into the standing ego is not the ego's collision: SUMO's walkers
-        # do not see vehicles that stand on crossings and walk through them.
-        for a in p.pedestrians if st.speed > 0.0 else ():
-            if math.hypot(a.x - st.x, a.y - st.y) < reach + 0.5 and boxes_overlap(ego_box, a.box):
-                events.append("collision_pedestrian")
-                break
-        if off_paved(self._paved, box_corners(ego_box)):
-            events.append("collision_static")
-
-        front = p.s + 0.5 * c.length
-        for k, stop in enumerate(self.route.stops):
-            if prev_front < stop.s <= front and abs(p.lateral) < 5.0:
-                if stop.control == "light":
-                    if light_state(stop) in RED_STATES:
-                        events.append("red_light")
-                elif stop.control == "stop" and k not in p.served_stops:
-                    events.append("stop_sign")
-        return events
-
-    def desired_speed(self) -> float:
-        """v_desired of r_speed (m/s): the route's speed profile (limits, curves), lowered to
-        stop ``hazard_margin`` m before a leader, pedestrian, red light or unserved stop sign
-        at ``comfort_decel``."""
-        p, task = self.perception, self.task
-        v = self.profile[min(p.index, len(self.profile) - 1)]
-        hazards = [p.leader_gap, p.pedestrian_gap]
-        if p.next_stop is not None:
-            dist = p.next_stop.s - (p.s + 0.5 * self.ego_cfg.length)
-            if p.next_stop.control == "stop" or p.light_state in STOP_SIGNAL_STATES:
-                hazards.append(dist)
-        for d in hazards:
-            if d < math.inf:
-                v = min(v, math.sqrt(2.0 * task.comfort_decel * max(0.0, d - task.hazard_margin)))
-        if p.leader is not None and p.leader_gap < 3.0 * task.hazard_margin:
-            v = max(min(v, p.leader.speed), 0.0)
-        return v
-
-    def _reward_terms(
-        self, steer_target: float, arrived: bool, violation: bool
-    ) -> dict[str, float]:
-        p, task = self.perception, self.task
-        v = self.ego.state.speed
-        terms = {
-            "speed": 1.0 - abs(v - self.desired_speed()) / self.ego_cfg.max_speed,
-            "position": -0.5 * abs(p.lateral),
-            "rotation": -abs(p.heading_error),
-            "action": -task.action_penalty
-            if abs(steer_target - self._prev_steer_target) > task.steer_change
-            else 0.0,
-            "terminal": task.terminal_reward
-            if arrived
-            else (-task.terminal_reward if violation else 0.0),
-        }
-        self._prev_steer_target = steer_target
-        return terms
-
-    # -------------------------------------------------------------------------- metrics
-
-    def episode_metrics(self) -> dict[str, Any]:
-        """The CARLA leaderboard 1.0 metrics of the episode so far (RC and DS in %)."""
-        assert self.route is not None
-        s = self.stats
-        completion = 100.0 * min(1.0, s.best_s / self.route.length) if self.route.length else 0.0
-        if s.termination == "destination":
-            completion = 100.0
-        penalty = 1.0
-        for kind, coefficient in PENALTY.items():
-            penalty *= coefficient ** s.infractions.get(kind, 0)
-        crash = any(s.infractions.get(k, 0) for k in PENALTY if k.startswith("collision"))
-        return {
-            "success": s.termination == "destination",
-            "crash": bool(crash),
-            "route_completion": completion,
-            "infraction_penalty": penalty,
-            "driving_score": completion * penalty,
-            "infractions": {
-                k: s.infractions.get(k, 0) for k in (*PENALTY, "route_deviation", "blocked")
-            },
-            "normalized_reward": s.episode_return / max(1, s.steps),
-            "episode_return": s.episode_return,
-            "episode_length": s.steps,
-            "route_length": self.route.length,
-            "termination": s.termination,
-            "town": self.town_name,
-            "weather": self.weather.name,
-        }
+            events = referee.infractions(previous, p, light_state)
+        self._perception = p
+        reward, terminated, truncated, info = referee.judge(p, events, steer_target)
+        obs = observe(p, self.np_random)
+        return obs, reward, terminated, truncated, {"revealed": False, **info}
 
     # --------------------------------------------------------------------------- render
 
@@ -438,19 +264,3 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         if self._renderer is None or self._renderer.town != self.town_name:
             self._renderer = TopDownRenderer(self.town_name)
         return self._renderer.frame(self)
-
-
-def speed_profile(route: Route, lat_accel: float, decel: float) -> list[float]:
-    """Highest comfortable speed at each route point (m/s): the lane limit, curve speed
-    sqrt(lat_accel / curvature), and a backward pass so that every drop is reached by braking
-    at ``decel``."""
-    n = len(route.xs)
-    v = list(route.limits)
-    for i in range(n):
-        dh = wrap_angle(route.headings[min(i + 2, n - 1)] - route.headings[max(i - 2, 0)])
-        curvature = abs(dh) / (4.0 * SPACING)
-        if curvature > 1e-4:
-            v[i] = min(v[i], math.sqrt(lat_accel / curvature))
-    for i in range(n - 2, -1, -1):
-        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * decel * SPACING))
-    return v

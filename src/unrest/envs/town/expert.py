@@ -108,7 +108,7 @@ class Autopilot:
         route, st, p = env.route, env.ego.state, env.perception
         assert route is not None
         decel = b.decel * env.weather.friction
-        profile = env.profile
+        profile = p.trip.profile
         v = b.cruise * profile[min(p.index + 2, len(profile) - 1)]
         front = p.s + 0.5 * env.ego_cfg.length
 
