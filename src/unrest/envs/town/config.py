@@ -1,7 +1,7 @@
 """Constants of the town task: towns, weathers, ego vehicle, traffic, observation and metrics.
 
 Units: metres, seconds, m/s, m/s^2, radians (yaw counter-clockwise from east) unless a name
-says otherwise. SUMO's own angles (degrees clockwise from north) never leave ``env.py``.
+says otherwise. SUMO's own angles (degrees clockwise from north) never leave ``sumo.py``.
 """
 
 from __future__ import annotations

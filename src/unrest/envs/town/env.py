@@ -51,6 +51,7 @@ from unrest.envs.town.config import (
 )
 from unrest.envs.town.dynamics import Bicycle
 from unrest.envs.town.perception import Perception, Trip, observe, perceive
+from unrest.envs.town.render import TopDownRenderer
 from unrest.envs.town.rules import EpisodeStats, Referee, speed_profile
 from unrest.envs.town.sumo import Simulation, light_state
 from unrest.envs.town.world import Route, TownMap, load_map, plan_route, route_from_edges
@@ -132,7 +133,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self.ego = Bicycle(self.ego_cfg, 1.0, np.random.default_rng(0))
         self._perception: Perception | None = None
         self._referee: Referee | None = None
-        self._renderer: Any = None
+        self._renderer: TopDownRenderer | None = None
         self.caption = ""  # drawn under rendered frames; see set_caption
 
     def close(self) -> None:
@@ -259,8 +260,8 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        from unrest.envs.town.render import TopDownRenderer
-
-        if self._renderer is None or self._renderer.town != self.town_name:
-            self._renderer = TopDownRenderer(self.town_name)
-        return self._renderer.frame(self)
+        p = self.perception
+        if self._renderer is None or self._renderer.town != p.trip.town.name:
+            self._renderer = TopDownRenderer(p.trip.town.name)
+        scene = self.sim.scene(p.ego.x, p.ego.y, self._renderer.reach)
+        return self._renderer.frame(p, scene, self.stats.best_s, self.caption)

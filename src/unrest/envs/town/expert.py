@@ -1,7 +1,8 @@
 """Rule-based autopilot of ``unrest/Town-v0``, in the spirit of CARLA's Autopilot.
 
-Privileged: it reads the env's perception (every agent within 55 m, lights, route) rather
-than the noisy 37-number observation, as CARLA's autopilot reads the simulator. Steering is
+Privileged: it reads the env's perception (``perception.Perception``: every agent within 55 m,
+lights, route) rather than the noisy 37-number observation, as CARLA's autopilot reads the
+simulator. Steering is
 pure pursuit on the route centreline; the target speed is the least of the route's speed
 profile (limits, curves), car following (a Krauss safe speed), stopping for pedestrians, red
 and yellow lights and stop signs, giving way at minor links, and braking for vehicles whose
@@ -14,6 +15,7 @@ action.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -22,8 +24,8 @@ import numpy as np
 from unrest.envs.town.config import DT
 from unrest.envs.town.env import TownEnv
 from unrest.envs.town.geometry import wrap_angle
-from unrest.envs.town.perception import STOP_SIGNAL_STATES, Agent
-from unrest.envs.town.world import SPACING, StopLine
+from unrest.envs.town.perception import STOP_SIGNAL_STATES, Agent, Perception
+from unrest.envs.town.world import SPACING, Route, StopLine
 
 
 @dataclass(frozen=True)
@@ -61,13 +63,11 @@ DEADLOCK_WAIT = 8.0  # s waiting at a junction after which only very near foes h
 
 
 class Autopilot:
-    """``act(observation) -> [target steering angle (rad), target speed (m/s)]``."""
+    """``act(observation) -> [target steering angle (rad), target speed (m/s)]``, decided by
+    ``command`` on what ``perceive()`` returns: the env's perception of the step."""
 
-    def __init__(self, env: gym.Env, seed: int | None = None) -> None:
-        unwrapped = env.unwrapped
-        if not isinstance(unwrapped, TownEnv):
-            raise TypeError(f"the town autopilot drives a TownEnv, not {type(unwrapped).__name__}")
-        self.env: TownEnv = unwrapped
+    def __init__(self, perceive: Callable[[], Perception], seed: int | None = None) -> None:
+        self.perceive = perceive
         self.rng = np.random.default_rng(seed)
         self.behaviour = Behaviour.draw(self.rng)
         self.waited = 0.0  # s spent standing before the current junction
@@ -80,20 +80,23 @@ class Autopilot:
 
     def act(self, observation: np.ndarray) -> np.ndarray:
         del observation  # privileged: the env's perception is read instead
-        steer = self._steer()
-        speed = max(0.0, self._speed() + self.behaviour.speed_noise * float(self.rng.normal()))
+        return self.command(self.perceive())
+
+    def command(self, p: Perception) -> np.ndarray:
+        """The action for perception ``p`` (it draws the speed noise, and counts the time
+        spent standing before a junction)."""
+        steer = self._steer(p)
+        speed = max(0.0, self._speed(p) + self.behaviour.speed_noise * float(self.rng.normal()))
         if speed < 0.3:
             speed = 0.0
         # The commands must lie in the action space, or datasets of them fail validation.
-        c = self.env.ego_cfg
+        c = p.trip.ego
         steer = min(c.max_steer, max(-c.max_steer, steer))
         return np.array([steer, min(c.max_speed, speed)], dtype=np.float32)
 
-    def _steer(self) -> float:
-        env = self.env
-        route, st, p = env.route, env.ego.state, env.perception
-        assert route is not None
-        wb = env.ego_cfg.wheelbase
+    def _steer(self, p: Perception) -> float:
+        route, st = p.trip.route, p.ego
+        wb = p.trip.ego.wheelbase
         rear_x = st.x - 0.5 * wb * math.cos(st.yaw)
         rear_y = st.y - 0.5 * wb * math.sin(st.yaw)
         lookahead = min(12.0, max(4.0, 3.0 + 0.5 * st.speed))
@@ -103,14 +106,13 @@ class Autopilot:
         dist = max(1.0, math.hypot(dx, dy))
         return math.atan2(2.0 * wb * math.sin(alpha), dist)
 
-    def _speed(self) -> float:
-        env, b = self.env, self.behaviour
-        route, st, p = env.route, env.ego.state, env.perception
-        assert route is not None
-        decel = b.decel * env.weather.friction
-        profile = p.trip.profile
+    def _speed(self, p: Perception) -> float:
+        b, trip = self.behaviour, p.trip
+        route, st = trip.route, p.ego
+        decel = b.decel * trip.weather.friction
+        profile = trip.profile
         v = b.cruise * profile[min(p.index + 2, len(profile) - 1)]
-        front = p.s + 0.5 * env.ego_cfg.length
+        front = p.s + 0.5 * trip.ego.length
 
         def stop_in(d: float) -> float:
             """Target speed to stand ``d`` m ahead: braking at ``decel``, or at once when
@@ -130,59 +132,58 @@ class Autopilot:
             if 0.0 < a.s - front < 15.0 and abs(a.lateral) < 4.0:
                 v = min(v, 4.0)
 
-        stop, k = self._next_junction(front)
+        stop, k = self._next_junction(route, front)
         holding = False
         if stop is not None:
             d = stop.s - front
             must_stop = False
             give_way = stop.control == "yield"
             if stop.control == "light":
-                state = env.perception.light_state if stop is p.next_stop else ""
+                state = p.light_state if stop is p.next_stop else ""
                 if state in STOP_SIGNAL_STATES:
-                    # Yellow: stop if it can be done at the full brake, else clear the junction.
-                    can_stop = d > st.speed**2 / (2.0 * env.ego.max_decel) + 0.5
+                    # Yellow: stop if it can be done at the full brake (the ego's, scaled by the
+                    # friction as in dynamics.Bicycle), else clear the junction.
+                    full_brake = trip.ego.max_decel * trip.weather.friction
+                    can_stop = d > st.speed**2 / (2.0 * full_brake) + 0.5
                     must_stop = state not in "yY" or can_stop
                 give_way = state == "g"
             elif stop.control == "stop":
-                must_stop = k not in env.served_stops
+                must_stop = k not in p.served_stops
                 give_way = not must_stop
             if must_stop:
                 v = min(v, stop_in(d - STOP_MARGIN))
                 holding = d < STOP_MARGIN + 2.0
             elif give_way and d < 25.0:
                 v = min(v, 4.0 + d * 0.3)
-                if self._foes(stop, d):
+                if self._foes(p, stop, d):
                     v = min(v, stop_in(d - STOP_MARGIN))
                     holding = d < STOP_MARGIN + 2.0
         # Inside a junction the ego clears it rather than stopping in the crossing traffic's
         # way; the corridor leader still stops it for anything right in its path.
         inside = any(st_.s <= front and p.s <= st_.s_exit for st_ in route.stops)
-        if not inside and self._crossing_conflict():
+        if not inside and self._crossing_conflict(p):
             v = 0.0
         self.waited = self.waited + DT if holding and st.speed < 0.5 else 0.0
         return v
 
-    def _next_junction(self, front: float) -> tuple[StopLine | None, int]:
+    @staticmethod
+    def _next_junction(route: Route, front: float) -> tuple[StopLine | None, int]:
         """The next stop line ahead of the ego's front bumper within 60 m, and its index."""
-        route = self.env.route
-        assert route is not None
         for k, stop in enumerate(route.stops):
             if stop.s >= front - 0.3:
                 return (stop, k) if stop.s - front < 60.0 else (None, -1)
         return None, -1
 
-    def _foes(self, stop: StopLine, d: float) -> bool:
+    def _foes(self, p: Perception, stop: StopLine, d: float) -> bool:
         """Vehicles that will reach the junction within the accepted gap (or are inside it),
         apart from those travelling our approach in our direction."""
-        env, b = self.env, self.behaviour
-        route, p = env.route, env.perception
-        assert route is not None
-        jx, jy = env.map.junctions[stop.junction].x, env.map.junctions[stop.junction].y
+        b, junction = self.behaviour, p.trip.town.junctions[stop.junction]
+        jx, jy = junction.x, junction.y
         radius = 8.0
         wait_limit = self.waited > DEADLOCK_WAIT
-        ego_time = (d + 2.0 * radius) / max(3.0, env.ego.state.speed)
+        ego_time = (d + 2.0 * radius) / max(3.0, p.ego.speed)
         for a in p.vehicles:
-            if self._same_approach(a, stop):
+            if self._same_approach(p.trip.route, a, stop):
                 continue
             dx, dy = jx - a.x, jy - a.y
             dist = math.hypot(dx, dy)
@@ -199,19 +200,17 @@ class Autopilot:
                 return True
         return False
 
-    def _same_approach(self, a: Agent, stop: StopLine) -> bool:
-        route = self.env.route
-        assert route is not None
+    @staticmethod
+    def _same_approach(route: Route, a: Agent, stop: StopLine) -> bool:
         i = min(max(int(a.s / SPACING), 0), len(route.headings) - 1)
         aligned = abs(wrap_angle(a.yaw - route.headings[i])) < 0.5
         return aligned and abs(a.lateral) < 4.0 and (a.s < stop.s or a.s > stop.s_exit)
 
-    def _crossing_conflict(self) -> bool:
+    @staticmethod
+    def _crossing_conflict(p: Perception) -> bool:
         """A vehicle not following our path whose constant-velocity prediction meets the
         ego's predicted position on the route within 3 s, ahead of the ego."""
-        env = self.env
-        route, st, p = env.route, env.ego.state, env.perception
-        assert route is not None
+        route, st = p.trip.route, p.ego
         last = len(route.xs) - 1
         for a in p.vehicles:
             if a.s <= p.s or math.hypot(a.x - st.x, a.y - st.y) > 35.0:
@@ -238,5 +237,9 @@ class Autopilot:
 
 
 def make_expert(env: gym.Env, seed: int | None = None) -> Autopilot:
-    """Registry factory: the autopilot of a (possibly wrapped) ``TownEnv``."""
-    return Autopilot(env, seed)
+    """Registry factory: the autopilot of a (possibly wrapped) ``TownEnv``, reading the env's
+    perception at every step."""
+    town = env.unwrapped
+    if not isinstance(town, TownEnv):
+        raise TypeError(f"the town autopilot drives a TownEnv, not {type(town).__name__}")
+    return Autopilot(lambda: town.perception, seed)

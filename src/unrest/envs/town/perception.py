@@ -67,7 +67,7 @@ class Trip:
     weather: Weather
     ego: EgoConfig
     route: Route
-    profile: tuple[float, ...]  # m/s per route point: ``world.speed_profile``
+    profile: tuple[float, ...]  # m/s per route point: ``rules.speed_profile``
     route_xy: np.ndarray = field(init=False, repr=False)  # (2, n) route points, vectorised
 
     def __post_init__(self) -> None:
@@ -96,6 +96,16 @@ class Perception:
     light_state: str  # SUMO state char of the ego's link at next_stop ("" if no light)
     # Indices of route.stops whose stop sign the ego has stood at, this step included.
     served_stops: frozenset[int]
+
+
+@dataclass(frozen=True)
+class Scene:
+    """What a camera above the ego sees, for pictures (the ego perceives less): the other
+    vehicles and the pedestrians in a square around it, and every traffic light."""
+
+    vehicles: tuple[Agent, ...]  # world coordinates only
+    pedestrians: tuple[Agent, ...]
+    lights: dict[str, str]  # light id -> SUMO state string, a char per link
 
 
 def perceive(
@@ -142,8 +152,8 @@ def perceive(
             if stop.control == "light":
                 state = light_state(stop)
             break
-    # Standing in a stop zone serves the sign from the next step on; the ego's standing start
-    # at reset does not.
+    # Standing in a stop zone serves the sign (next_stop skips it from the next step on); the
+    # ego's standing start at reset does not.
     if previous is not None:
         served = served | {
             k

@@ -3,7 +3,9 @@
 A frame shows the paved area (roads, junctions, sidewalks, zebra crossings), lane marks
 (dashed between lanes of one direction, solid at the centre of the road), stop lines (white at
 stop signs, in the light's colour at signals), the ego's route ahead, the other vehicles, the
-pedestrians, the ego, a status line and an optional caption (``TownEnv.set_caption``).
+pedestrians, the ego, a status line and an optional caption (``TownEnv.set_caption``). It
+draws a ``perception.Perception`` (the ego, its route) and a ``perception.Scene`` (everything
+else in the picture) on the town's static map.
 """
 
 from __future__ import annotations
@@ -12,17 +14,13 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-import libsumo
 import numpy as np
 from PIL import Image, ImageDraw
 
 from unrest.envs.town.geometry import box_corners
+from unrest.envs.town.perception import Perception, Scene
 from unrest.envs.town.world import Lane, load_map
-
-if TYPE_CHECKING:
-    from unrest.envs.town.env import TownEnv
 
 Color = tuple[int, int, int]
 ToPixel = Callable[[tuple[float, float]], tuple[float, float]]
@@ -56,6 +54,7 @@ class TopDownRenderer:
     def __init__(self, town: str, size: int = 400, scale: float = 4.0) -> None:
         self.town = town
         self.size, self.scale = size, scale
+        self.reach = 0.5 * size / scale + 5.0  # m from the ego (along x and y) worth drawing
         self.map = load_map(town)
         lanes = list(self.map.lanes.values())
         self._lanes = lanes
@@ -86,17 +85,19 @@ class TopDownRenderer:
             c = controlled[0]
             self._stops.append(([left, right], c.tl, c.link_index))
 
-    def frame(self, env: TownEnv) -> np.ndarray:
-        """An (size, size, 3) uint8 picture of ``env`` now."""
-        st = env.ego.state
+    def frame(self, p: Perception, scene: Scene, progress: float, caption: str = "") -> np.ndarray:
+        """An (size, size, 3) uint8 picture of ``p`` and ``scene`` (within ``reach`` of the
+        ego), with ``progress`` (m, the farthest route arc length reached) in the status line
+        and ``caption`` under it all."""
+        st, trip = p.ego, p.trip
         cx, cy = st.x, st.y
-        half = 0.5 * self.size / self.scale + 5.0
+        half = self.reach
         img = Image.new("RGB", (self.size, self.size), GRASS)
         draw = ImageDraw.Draw(img)
         s, mid = self.scale, 0.5 * self.size
 
-        def px(p: tuple[float, float]) -> tuple[float, float]:
-            return (mid + (p[0] - cx) * s, mid - (p[1] - cy) * s)
+        def px(q: tuple[float, float]) -> tuple[float, float]:
+            return (mid + (q[0] - cx) * s, mid - (q[1] - cy) * s)
 
         b = self._boxes
         visible = np.nonzero(
@@ -107,7 +108,7 @@ class TopDownRenderer:
         )[0]
         for j in self.map.junctions.values():
             if abs(j.x - cx) < half + 30 and abs(j.y - cy) < half + 30 and len(j.shape) >= 3:
-                draw.polygon([px(p) for p in j.shape], fill=ROAD)
+                draw.polygon([px(q) for q in j.shape], fill=ROAD)
         lanes = [self._lanes[i] for i in visible.tolist()]
         for kind, color in (
             ("sidewalk", SIDEWALK),
@@ -123,59 +124,39 @@ class TopDownRenderer:
                 self._zebra(draw, ln, px)
         for line in self._dashes:
             if any(abs(x - cx) < half and abs(y - cy) < half for x, y in line):
-                self._dashed(draw, [px(p) for p in line])
+                self._dashed(draw, [px(q) for q in line])
         for line in self._centres:
             if any(abs(x - cx) < half and abs(y - cy) < half for x, y in line):
-                draw.line([px(p) for p in line], fill=CENTRE, width=max(1, round(0.15 * s)))
-        states: dict[str, str] = {}
+                draw.line([px(q) for q in line], fill=CENTRE, width=max(1, round(0.15 * s)))
         for seg, tl, index in self._stops:
             if not any(abs(x - cx) < half and abs(y - cy) < half for x, y in seg):
                 continue
-            if tl:
-                if tl not in states:
-                    states[tl] = libsumo.trafficlight.getRedYellowGreenState(tl)
-                color = LIGHT.get(states[tl][index].lower(), MARK)
-            else:
-                color = MARK
-            draw.line([px(p) for p in seg], fill=color, width=max(2, round(0.5 * s)))
+            color = LIGHT.get(scene.lights[tl][index].lower(), MARK) if tl else MARK
+            draw.line([px(q) for q in seg], fill=color, width=max(2, round(0.5 * s)))
 
-        if env.route is not None:
-            route = env.route
-            i0 = env.perception.index
-            pts = [px((route.xs[i], route.ys[i])) for i in range(i0, len(route.xs), 2)]
-            if len(pts) >= 2:
-                draw.line(pts, fill=ROUTE, width=max(1, round(0.4 * s)))
-        for vid in libsumo.vehicle.getIDList():
-            if vid == "ego":
-                continue
-            x, y = libsumo.vehicle.getPosition(vid)
-            if abs(x - cx) > half or abs(y - cy) > half:
-                continue
-            yaw = math.radians(90.0 - libsumo.vehicle.getAngle(vid))
-            length, width = libsumo.vehicle.getLength(vid), libsumo.vehicle.getWidth(vid)
-            centre = (x - 0.5 * length * math.cos(yaw), y - 0.5 * length * math.sin(yaw))
-            corners = box_corners((centre[0], centre[1], yaw, length, width))
-            draw.polygon([px(p) for p in corners], fill=VEHICLE, outline=(20, 20, 30))
-        for pid in libsumo.person.getIDList():
-            x, y = libsumo.person.getPosition(pid)
-            if abs(x - cx) < half and abs(y - cy) < half:
-                u, v = px((x, y))
-                r = max(2.0, 0.4 * s)
-                draw.ellipse((u - r, v - r, u + r, v + r), fill=PEDESTRIAN)
-        c = env.ego_cfg
+        route = trip.route
+        pts = [px((route.xs[i], route.ys[i])) for i in range(p.index, len(route.xs), 2)]
+        if len(pts) >= 2:
+            draw.line(pts, fill=ROUTE, width=max(1, round(0.4 * s)))
+        for a in scene.vehicles:
+            draw.polygon([px(q) for q in box_corners(a.box)], fill=VEHICLE, outline=(20, 20, 30))
+        for a in scene.pedestrians:
+            u, v = px((a.x, a.y))
+            r = max(2.0, 0.4 * s)
+            draw.ellipse((u - r, v - r, u + r, v + r), fill=PEDESTRIAN)
+        c = trip.ego
         corners = box_corners((st.x, st.y, st.yaw, c.length, c.width))
-        draw.polygon([px(p) for p in corners], fill=EGO, outline=(255, 255, 255))
+        draw.polygon([px(q) for q in corners], fill=EGO, outline=(255, 255, 255))
 
-        length = env.route.length if env.route is not None else 1.0
         status = (
-            f"{env.town_name} / {env.weather.name}  t={env.time:5.1f}s  v={st.speed:4.1f} m/s  "
-            f"route {100.0 * env.stats.best_s / max(1.0, length):3.0f}%"
+            f"{trip.town.name} / {trip.weather.name}  t={p.time:5.1f}s  v={st.speed:4.1f} m/s  "
+            f"route {100.0 * progress / max(1.0, route.length):3.0f}%"
         )
         draw.rectangle((0, 0, self.size, 14), fill=(0, 0, 0))
         draw.text((4, 2), status, fill=MARK)
-        if env.caption:
+        if caption:
             draw.rectangle((0, self.size - 16, self.size, self.size), fill=(0, 0, 0))
-            draw.text((4, self.size - 14), env.caption, fill=MARK)
+            draw.text((4, self.size - 14), caption, fill=MARK)
         return np.asarray(img)
 
     def _lane(self, draw: ImageDraw.ImageDraw, ln: Lane, color: Color, px: ToPixel) -> None:

@@ -28,7 +28,7 @@ import sumo
 
 from unrest.envs.town.config import DT, EgoConfig, TrafficConfig, Weather
 from unrest.envs.town.dynamics import EgoState
-from unrest.envs.town.perception import CONTEXT_RANGE, PEDESTRIAN_SIZE, Agent
+from unrest.envs.town.perception import CONTEXT_RANGE, PEDESTRIAN_SIZE, Agent, Scene
 from unrest.envs.town.world import (
     Lane,
     Route,
@@ -63,6 +63,22 @@ def _sidewalks(town: str) -> tuple[Lane, ...]:
     return tuple(
         town_map.lanes[k] for k in sorted(town_map.lanes) if town_map.lanes[k].kind == "sidewalk"
     )
+
+
+def _vehicle(
+    vid: str, x: float, y: float, angle: float, speed: float, length: float, width: float
+) -> Agent:
+    """A SUMO vehicle at front bumper (x, y), heading ``angle`` (SUMO's degrees clockwise
+    from north), as an agent: our boxes are centred, our yaw counter-clockwise from east."""
+    yaw = math.radians(90.0 - angle)
+    x -= 0.5 * length * math.cos(yaw)
+    y -= 0.5 * length * math.sin(yaw)
+    return Agent(vid, x, y, yaw, speed, length, width)
+
+
+def _pedestrian(pid: str, x: float, y: float, angle: float, speed: float) -> Agent:
+    """A SUMO person at (x, y), heading ``angle`` (as for ``_vehicle``), as an agent."""
+    return Agent(pid, x, y, math.radians(90.0 - angle), speed, PEDESTRIAN_SIZE, PEDESTRIAN_SIZE)
 
 
 def light_state(stop: StopLine) -> str:
@@ -268,19 +284,41 @@ class Simulation:
             if aid == EGO:
                 continue
             x, y = r[_POSITION]
-            yaw = math.radians(90.0 - r[_ANGLE])  # SUMO: degrees clockwise from north
             if aid[0] == "p":
-                pedestrians.append(
-                    Agent(aid, x, y, yaw, r[_SPEED], PEDESTRIAN_SIZE, PEDESTRIAN_SIZE)
-                )
+                pedestrians.append(_pedestrian(aid, x, y, r[_ANGLE], r[_SPEED]))
             else:
-                length = r[_LENGTH]
-                # SUMO reports the front bumper; our boxes are centred.
-                x -= 0.5 * length * math.cos(yaw)
-                y -= 0.5 * length * math.sin(yaw)
-                vehicles.append(Agent(aid, x, y, yaw, r[_SPEED], length, r[_WIDTH]))
+                vehicles.append(_vehicle(aid, x, y, r[_ANGLE], r[_SPEED], r[_LENGTH], r[_WIDTH]))
         self._notice(vehicles, ego)
         return vehicles, pedestrians
+
+    def scene(self, x: float, y: float, reach: float) -> Scene:
+        """The other vehicles and the pedestrians within ``reach`` m of (x, y) along x and y
+        (the vehicles' front bumpers), and the state of every traffic light."""
+        v, person = libsumo.vehicle, libsumo.person
+        vehicles = []
+        for vid in v.getIDList():
+            if vid == EGO:
+                continue
+            vx, vy = v.getPosition(vid)
+            if abs(vx - x) > reach or abs(vy - y) > reach:
+                continue
+            vehicles.append(
+                _vehicle(
+                    vid, vx, vy, v.getAngle(vid), v.getSpeed(vid), v.getLength(vid), v.getWidth(vid)
+                )
+            )
+        pedestrians = []
+        for pid in person.getIDList():
+            px, py = person.getPosition(pid)
+            if abs(px - x) < reach and abs(py - y) < reach:
+                pedestrians.append(
+                    _pedestrian(pid, px, py, person.getAngle(pid), person.getSpeed(pid))
+                )
+        lights = {
+            tl: libsumo.trafficlight.getRedYellowGreenState(tl)
+            for tl in libsumo.trafficlight.getIDList()
+        }
+        return Scene(tuple(vehicles), tuple(pedestrians), lights)
 
     def _notice(self, vehicles: list[Agent], ego: EgoState) -> None:
         """Drivers notice the ego at junctions only within their (hidden) visibility range:
