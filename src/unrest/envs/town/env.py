@@ -1,24 +1,23 @@
 """``unrest/Town-v0``: the paper's driving task (App. D) on SUMO.
 
-The ego is a kinematic bicycle integrated here (``dynamics.Bicycle``); every step it is placed
-into SUMO with ``moveToXY`` so that the simulated traffic reacts to it, then SUMO advances
-0.1 s. Collisions, traffic-rule violations, route progress, the observation, the reward and
-the CARLA-leaderboard metrics are computed here from SUMO's vehicle and pedestrian states.
+The ego is a kinematic bicycle (``dynamics.Bicycle``) driving through SUMO's traffic
+(``sumo.py``); each step the env moves it, advances SUMO 0.1 s, perceives (``perception.py``)
+and judges the step (``rules.py``).
 
 Action (2,): target steering angle [rad, positive left, |.| <= 0.6], target speed [m/s, 0-15].
 Observation (37,): ``config.OBS_FIELDS`` lists the fields in order with units and defaults.
 Reward: the paper's five terms, named in ``info["reward_terms"]``: r_speed = 1 - |v - v_desired|
-/ 15 (``TownEnv.desired_speed``), r_position = -0.5 |lateral offset|, r_rotation = -|heading
+/ 15 (``rules.desired_speed``), r_position = -0.5 |lateral offset|, r_rotation = -|heading
 error|, r_action = -0.1 when the target steering changes by more than 0.01 rad, r_terminal = +10
 at the destination and -10 at a collision, red light or stop sign (0 when the route is left,
 the ego is blocked or time runs out: no rule was broken).
 
 Episode ends (terminated): destination, any collision (oriented boxes against vehicles and
 pedestrians, the latter only while the ego moves; a box corner off the paved area is a static
-collision), crossing a stop line on
-red, crossing a stop line without having stood (<= 0.5 m/s within 8 m before it), more than
-30 m from the route, no 0.5 m of progress for 90 s. Truncated: route length / 2 m/s + 60 s.
-The last step's info holds the leaderboard metrics (``TownEnv.episode_metrics``).
+collision), crossing a stop line on red, crossing a stop line without having stood (<= 0.5 m/s
+within 8 m before it), more than 30 m from the route, no 0.5 m of progress for 90 s.
+Truncated: route length / 2 m/s + 60 s. The last step's info holds the leaderboard metrics
+(``rules.Referee.episode_metrics``).
 
 ``info["revealed"]`` is always False: the hidden driver types never become known to the ego
 at a single step, so the town has no moment of revelation.
@@ -29,34 +28,20 @@ second one raises at reset); parallel environments are processes.
 
 from __future__ import annotations
 
-import contextlib
-import functools
-import itertools
-import math
-import os
-import shutil
-import tempfile
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from typing import Any
 
 import gymnasium as gym
-import libsumo
 import numpy as np
-import sumo
 
 from unrest.envs.town.config import (
-    D_MAX,
     DT,
-    N_WAYPOINTS,
     OBS_DIM,
-    OBS_FIELDS,
-    PENALTY,
     TEST_TOWNS,
     TEST_WEATHERS,
     TOWNS,
     TRAIN_TOWNS,
     TRAIN_WEATHERS,
-    WAYPOINT_SPACING,
     WEATHERS,
     EgoConfig,
     RouteConfig,
@@ -65,94 +50,11 @@ from unrest.envs.town.config import (
     Weather,
 )
 from unrest.envs.town.dynamics import Bicycle
-from unrest.envs.town.geometry import (
-    Box,
-    box_corners,
-    boxes_overlap,
-    off_paved,
-    paved_raster,
-    wrap_angle,
-)
-from unrest.envs.town.world import (
-    SPACING,
-    Lane,
-    Route,
-    StopLine,
-    TownMap,
-    load_map,
-    net_path,
-    plan_route,
-    random_edge_walk,
-    route_from_edges,
-)
-
-_C = libsumo.constants
-_POSITION, _SPEED, _ANGLE = _C.VAR_POSITION, _C.VAR_SPEED, _C.VAR_ANGLE
-_LENGTH, _WIDTH = _C.VAR_LENGTH, _C.VAR_WIDTH
-_VARS = [_POSITION, _SPEED, _ANGLE, _LENGTH, _WIDTH]
-_PERSON_VARS = [_POSITION, _SPEED, _ANGLE]
-EGO = "ego"
-CONTEXT_RANGE = 55.0  # m around the ego fetched from SUMO each step (> D_MAX)
-OBS_DEFAULTS = tuple(f[2] for f in OBS_FIELDS)
-PEDESTRIAN_SIZE = 0.5  # m, side of a pedestrian's square box
-RED_STATES = frozenset("rRu")  # crossing the stop line on these is running a red light
-STOP_SIGNAL_STATES = frozenset("rRuyY")  # observed as "red light ahead": the ego must stop
-
-# The open simulation of this process (libsumo holds one), or None.
-_ACTIVE: TownEnv | None = None
-
-
-@dataclass(slots=True)
-class Agent:
-    """A vehicle or pedestrian near the ego, in world and route coordinates."""
-
-    id: str
-    x: float  # m, box centre
-    y: float
-    yaw: float  # rad
-    speed: float  # m/s
-    length: float  # m
-    width: float  # m
-    s: float = math.nan  # m, route arc length of the nearest route point
-    lateral: float = math.inf  # m, signed offset from the route centreline (left positive)
-
-    @property
-    def box(self) -> Box:
-        return (self.x, self.y, self.yaw, self.length, self.width)
-
-
-@dataclass
-class Perception:
-    """What the env knows this step; the observation reads a noisy, range-limited subset and
-    the (privileged) expert reads all of it."""
-
-    vehicles: list[Agent] = field(default_factory=list)
-    pedestrians: list[Agent] = field(default_factory=list)
-    s: float = 0.0  # m, ego centre's route arc length
-    lateral: float = 0.0  # m, left positive
-    heading_error: float = 0.0  # rad, route heading - ego yaw
-    index: int = 0  # route point nearest the ego
-    leader: Agent | None = None
-    leader_gap: float = math.inf  # m, bumper to bumper along the route
-    pedestrian: Agent | None = None
-    pedestrian_gap: float = math.inf  # m, ego front bumper to the pedestrian along the route
-    next_stop: StopLine | None = None
-    light_state: str = ""  # SUMO state char of the ego's link at next_stop ("" if no light)
-
-
-@dataclass
-class EpisodeStats:
-    steps: int = 0
-    episode_return: float = 0.0
-    best_s: float = 0.0
-    last_progress_time: float = 0.0
-    infractions: dict[str, int] = field(default_factory=dict)
-    termination: str = ""
-
-
-def lerp(bounds: tuple[float, float], t: float) -> float:
-    """The point ``t`` (clipped to [0, 1]) of the way from ``bounds[0]`` to ``bounds[1]``."""
-    return bounds[0] + (bounds[1] - bounds[0]) * min(1.0, max(0.0, t))
+from unrest.envs.town.perception import Perception, Trip, observe, perceive
+from unrest.envs.town.render import TopDownRenderer
+from unrest.envs.town.rules import EpisodeStats, Referee, speed_profile
+from unrest.envs.town.sumo import Simulation, light_state
+from unrest.envs.town.world import Route, TownMap, load_map, plan_route, route_from_edges
 
 
 def _default_route_cfg(route_length: tuple[float, float] | None) -> RouteConfig:
@@ -222,186 +124,60 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
             np.array([c.max_steer, c.max_speed], dtype=np.float32),
             dtype=np.float32,
         )
-        self._tmpdir = tempfile.mkdtemp(prefix="unrest-town-")
-        self._running = False
-        self._move_pending = False  # a moveToXY was sent and no step has executed it yet
+        self.sim = Simulation(self.ego_cfg, self.traffic)
         # Episode state, set by reset().
         self.town_name = towns[0]
         self.weather: Weather = WEATHERS[weathers[0]]
         self.map: TownMap = load_map(self.town_name)
         self.route: Route | None = None
         self.ego = Bicycle(self.ego_cfg, 1.0, np.random.default_rng(0))
-        self.perception = Perception()
-        self.stats = EpisodeStats()
-        self.time = 0.0
-        self.max_time = 0.0
-        self._driver_visibility: list[float] = []
-        self._vehicle_type: dict[str, int] = {}
-        self._ignoring: dict[str, bool] = {}
-        self._spawned = 0
-        self._persons = 0
-        self.served_stops: set[int] = set()  # indices of route.stops whose stop sign was served
-        self._prev_steer_target = 0.0
-        self._renderer: Any = None
+        self._perception: Perception | None = None
+        self._referee: Referee | None = None
+        self._renderer: TopDownRenderer | None = None
         self.caption = ""  # drawn under rendered frames; see set_caption
-        self.profile: list[float] = []  # m/s per route point, see speed_profile
-        self._route_xy = np.zeros((2, 0))  # route points as arrays, for vectorised projection
-        self._paved = paved_raster(self.town_name)
-
-    # ----------------------------------------------------------------------- simulation
-
-    def _sumo_args(self, seed: int, types_file: str) -> list[str]:
-        return [
-            "-n", net_path(self.town_name),
-            "-a", types_file,
-            "--step-length", str(DT),
-            "--seed", str(seed),
-            "--no-step-log", "--no-warnings",
-            "--collision.action", "none",  # the ego's collisions are ours; SUMO's cars do not crash
-            "--time-to-teleport", "60",  # resolves rare gridlocks of background traffic
-            "--pedestrian.model", "striping",
-            "--default.speeddev", "0",  # speed factors are drawn per driver type below
-        ]  # fmt: skip
-
-    def _write_types(self, path: str) -> None:
-        """Per-episode driver types (hidden from the ego), one per vehicle slot: aggressiveness
-        a ~ U(0,1) drives the attributes, with independent jitter so types are not 1-D."""
-        tc, w, rng = self.traffic, self.weather, self.np_random
-        n = max(1, 2 * tc.vehicles)
-        lines = ["<additional>"]
-        self._driver_visibility = []
-        for k in range(n):
-            a = float(rng.uniform())
-            j = rng.uniform(-0.15, 0.15, 5)
-            speed_factor = lerp(tc.speed_factor, a + j[0])
-            visibility = lerp(tc.visibility, 1.0 - a + j[1]) * w.visibility_scale
-            tau = lerp(tc.tau, 1.0 - a + j[2])
-            min_gap = lerp(tc.min_gap, 1.0 - a + j[3])
-            ignore = lerp(tc.ignore_foe_prob, a * a + j[4])
-            sigma = min(1.0, lerp(tc.sigma, float(rng.uniform())) + w.imperfection)
-            self._driver_visibility.append(visibility)
-            lines.append(
-                f'<vType id="d{k}" speedFactor="{speed_factor:.3f}" tau="{tau:.3f}" '
-                f'minGap="{min_gap:.3f}" sigma="{sigma:.3f}" impatience="{a:.3f}" '
-                f'decel="{tc.decel * w.friction:.3f}" '
-                f'emergencyDecel="{tc.emergency_decel * w.friction:.3f}" '
-                f'jmIgnoreFoeProb="{ignore:.3f}" jmIgnoreFoeSpeed="8.0"/>'
-            )
-        c = self.ego_cfg
-        lines.append(
-            f'<vType id="ego_t" length="{c.length}" width="{c.width}" minGap="0.5" '
-            f'decel="{c.max_decel * w.friction:.2f}" color="1,0,0"/>'
-        )
-        lines.append("</additional>")
-        with open(path, "w") as f:
-            f.write("\n".join(lines))
-
-    def _start(self, seed: int) -> None:
-        global _ACTIVE
-        if _ACTIVE is not None and _ACTIVE is not self:
-            raise RuntimeError(
-                "another TownEnv holds this process's SUMO simulation (libsumo runs one per "
-                "process): close it first, or run environments in separate processes"
-            )
-        os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
-        os.makedirs(self._tmpdir, exist_ok=True)  # close() removes it; a reset may follow
-        types_file = os.path.join(self._tmpdir, "types.add.xml")
-        self._write_types(types_file)
-        args = self._sumo_args(seed, types_file)
-        if self._running:
-            libsumo.load(args)
-        else:
-            libsumo.start(["sumo", *args])
-            self._running = True
-            _ACTIVE = self
 
     def close(self) -> None:
-        global _ACTIVE
-        if self._running:
-            self._running = False
-            if _ACTIVE is self:
-                _ACTIVE = None
-            if self._move_pending:
-                # A moveToXY that no step has executed outlives libsumo.close() and crashes the
-                # process's next simulation (libsumo 1.28): execute it first.
-                self._move_pending = False
-                with contextlib.suppress(libsumo.TraCIException):
-                    libsumo.simulationStep()
-            libsumo.close()
-        if self._renderer is not None:
-            self._renderer = None
-        shutil.rmtree(self._tmpdir, ignore_errors=True)
+        self.sim.close()
+        self._renderer = None
         super().close()
 
     @property
     def running(self) -> bool:
         """Whether this env holds an open SUMO simulation."""
-        return self._running
+        return self.sim.running
 
-    # --------------------------------------------------------------------------- traffic
+    @property
+    def perception(self) -> Perception:
+        """What the ego perceives now (``perception.Perception``); reset() makes the first."""
+        if self._perception is None:
+            raise RuntimeError("call reset() first")
+        return self._perception
 
-    def _lane_point(self, lane_id: str, pos: float) -> tuple[float, float]:
-        shape = self.map.lanes[lane_id].shape
-        left = pos
-        for a, b in itertools.pairwise(shape):
-            d = math.dist(a, b)
-            if left <= d or b == shape[-1]:
-                t = min(1.0, left / d) if d > 0 else 0.0
-                return (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))
-            left -= d
-        return shape[-1]
+    @property
+    def served_stops(self) -> frozenset[int]:
+        """Indices of route.stops whose stop sign the ego has stood at."""
+        return self.perception.served_stops
 
-    def _spawn_vehicle(self, far_from: tuple[float, float]) -> None:
-        rng = self.np_random
-        for _ in range(20):
-            edges = random_edge_walk(self.map, rng, 300.0, 1500.0)
-            lanes = self.map.edges[edges[0]][2]
-            lane = lanes[int(rng.integers(len(lanes)))]
-            length = self.map.lanes[lane].length
-            pos = float(rng.uniform(0.0, max(0.0, length - 6.0)))
-            p = self._lane_point(lane, pos)
-            if math.dist(p, far_from) >= self.traffic.spawn_clearance:
-                break
-        else:
-            return  # no free spot this time; the count is topped up at the next arrival
-        vid = f"v{self._spawned}"
-        kind = self._spawned % len(self._driver_visibility)
-        self._spawned += 1
-        libsumo.route.add(f"r_{vid}", edges)
-        libsumo.vehicle.add(
-            vid,
-            f"r_{vid}",
-            typeID=f"d{kind}",
-            depart="now",
-            departLane=str(self.map.lanes[lane].index),
-            departPos=f"{pos:.2f}",
-            departSpeed="max",
-        )
-        self._vehicle_type[vid] = kind
+    @property
+    def time(self) -> float:
+        """s since the episode's start."""
+        return self.perception.time
 
-    def _spawn_pedestrian(self, far_from: tuple[float, float]) -> None:
-        rng = self.np_random
-        sidewalks = _sidewalks(self.town_name)
-        if len(sidewalks) < 2:
-            return
-        for _ in range(20):
-            i, j = rng.integers(len(sidewalks), size=2)
-            sidewalk, b = sidewalks[int(i)], sidewalks[int(j)].edge
-            a = sidewalk.edge
-            pos = float(rng.uniform(0.0, sidewalk.length))
-            if a != b and math.dist(self._lane_point(sidewalk.id, pos), far_from) >= 15.0:
-                break
-        else:
-            return  # retried at the next pedestrian top-up
-        stages = libsumo.simulation.findIntermodalRoute(a, b, modes="")
-        if not stages:
-            return
-        pid = f"p{self._persons}"
-        self._persons += 1
-        libsumo.person.add(pid, a, pos, depart=-3)
-        for st in stages:
-            libsumo.person.appendStage(pid, st)
-        libsumo.person.setSpeed(pid, float(rng.uniform(*self.traffic.walk_speed)))
+    @property
+    def stats(self) -> EpisodeStats:
+        """The running record of the episode (``rules.EpisodeStats``)."""
+        if self._referee is None:
+            raise RuntimeError("call reset() first")
+        return self._referee.stats
+
+    # The hidden driver types, which tests check the drivers' visibility of the ego against.
+    @property
+    def _driver_visibility(self) -> list[float]:
+        return self.sim.driver_visibility
+
+    @property
+    def _vehicle_type(self) -> dict[str, int]:
+        return self.sim.vehicle_type
 
     # ------------------------------------------------------------------------ gym API
 
@@ -423,424 +199,57 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         weather = options.get("weather", self.weathers[int(rng.integers(len(self.weathers)))])
         self.weather = WEATHERS[weather]
         self.map = load_map(self.town_name)
-        self._start(int(rng.integers(2**31 - 1)))
+        self._perception = None
+        self.sim.start(self.map, self.weather, int(rng.integers(2**31 - 1)), rng)
         if "route" in options:
             self.route = route_from_edges(self.map, list(options["route"]), self.route_cfg)
         else:
             self.route = plan_route(self.map, rng, self.route_cfg)
-        route = self.route
-        self.profile = speed_profile(route, self.task.curve_lat_accel, self.task.comfort_decel)
-        self._route_xy = np.asarray([route.xs, route.ys])
-        self._paved = paved_raster(self.town_name)
+        route, task = self.route, self.task
+        profile = speed_profile(route, task.curve_lat_accel, task.comfort_decel)
+        trip = Trip(self.map, self.weather, self.ego_cfg, route, tuple(profile))
         self.ego = Bicycle(self.ego_cfg, self.weather.friction, rng)
         self.ego.reset(route.xs[0], route.ys[0], route.headings[0])
-        self.perception = Perception()
-        self.stats = EpisodeStats()
-        self.time = 0.0
-        self.max_time = route.length / self.task.min_mean_speed + self.task.time_slack
-        self._vehicle_type, self._ignoring = {}, {}
-        self._spawned, self._persons = 0, 0
-        self.served_stops = set()
-        self._prev_steer_target = 0.0
-
-        first_lane = self.map.lanes[route.lanes[0]]
-        libsumo.route.add("r_ego", list(route.edges))
-        libsumo.vehicle.add(
-            EGO,
-            "r_ego",
-            typeID="ego_t",
-            depart="now",
-            departLane=str(first_lane.index),
-            departPos=f"{self.route_cfg.start_offset + 0.5 * self.ego_cfg.length:.2f}",
-            departSpeed="0",
-        )
-        traffic = options.get("traffic", True)
-        start = (route.xs[0], route.ys[0])
-        if traffic:
-            for _ in range(self.traffic.vehicles):
-                self._spawn_vehicle(start)
-            for _ in range(self.traffic.pedestrians):
-                self._spawn_pedestrian(start)
-        libsumo.simulationStep()
-        libsumo.vehicle.setSpeedMode(EGO, 0)
-        libsumo.vehicle.setLaneChangeMode(EGO, 0)
-        libsumo.vehicle.subscribeContext(EGO, _C.CMD_GET_VEHICLE_VARIABLE, CONTEXT_RANGE, _VARS)
-        libsumo.vehicle.subscribeContext(
-            EGO, _C.CMD_GET_PERSON_VARIABLE, CONTEXT_RANGE, _PERSON_VARS
-        )
-        self._traffic_on = traffic
-        self._place_ego()
-        libsumo.simulationStep()
-        self._move_pending = False
-        self._perceive()
-        return self._observation(), {"revealed": False, "town": self.town_name, "weather": weather}
+        self._referee = Referee(trip, task)
+        depart = self.route_cfg.start_offset + 0.5 * self.ego_cfg.length
+        agents = self.sim.add_ego(route, depart, self.ego.state, options.get("traffic", True))
+        p = perceive(trip, task, self.ego.state, 0.0, agents, light_state, None)
+        self._perception = p
+        return observe(p, rng), {"revealed": False, "town": self.town_name, "weather": weather}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self.route is None or not self._running:
+        if self._perception is None or self._referee is None or not self.sim.running:
             raise RuntimeError("call reset() before step()")
         try:
-            return self._step(action)
+            return self._step(action, self._perception, self._referee)
         except BaseException:
             self.close()
             raise
 
-    def _place_ego(self) -> None:
-        st, half = self.ego.state, 0.5 * self.ego_cfg.length
-        fx, fy = st.x + half * math.cos(st.yaw), st.y + half * math.sin(st.yaw)
-        angle = (90.0 - math.degrees(st.yaw)) % 360.0
-        # keepRoute=2: mapped onto whatever lane it is on, so that traffic there sees it.
-        # (Mixing in the cheaper keepRoute=1 fails: a keepRoute=2 move may replace the ego's
-        # SUMO route, after which route-bound mapping finds no road.)
-        try:
-            # Searching lanes within 8 m instead of SUMO's default 100 m makes the mapping
-            # about a fifth cheaper in the larger towns; farther from every lane (off the road
-            # already) the wide search runs.
-            libsumo.vehicle.moveToXY(EGO, "", 0, fx, fy, angle, keepRoute=2, matchThreshold=8.0)
-        except libsumo.TraCIException:
-            libsumo.vehicle.moveToXY(EGO, "", 0, fx, fy, angle, keepRoute=2)
-        self._move_pending = True
-
-    def _step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        assert self.route is not None
-        route, task = self.route, self.task
-        max_steer = self.ego_cfg.max_steer
-        steer_target = min(max_steer, max(-max_steer, float(action[0])))
-        speed_target = min(self.ego_cfg.max_speed, max(0.0, float(action[1])))
-        prev_front = self.perception.s + 0.5 * self.ego_cfg.length
+    def _step(
+        self, action: np.ndarray, previous: Perception, referee: Referee
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        c = self.ego_cfg
+        steer_target = min(c.max_steer, max(-c.max_steer, float(action[0])))
+        speed_target = min(c.max_speed, max(0.0, float(action[1])))
         self.ego.step(steer_target, speed_target)
-        self._place_ego()
-        # simulation.step, not simulationStep: the latter's Python step-listener hook costs
-        # about 10 us a step and we register no listeners.
-        libsumo.simulation.step()
-        self._move_pending = False
-        self.time += DT
-        self.stats.steps += 1
-        # SUMO teleports a vehicle that has stood still for --time-to-teleport (60 s, sooner
-        # than our blocked_time): the ego leaves the simulation, and the episode ends there,
-        # blocked, on the last perception.
-        if EGO in libsumo.simulation.getStartingTeleportIDList():
+        agents = self.sim.step(self.ego.state)
+        time = previous.time + DT
+        if agents is None:
+            # SUMO lost the ego (teleported for standing still 60 s, sooner than our
+            # blocked_time): the episode ends there, blocked, on the last perception (with the
+            # ego's own state and the clock moved on).
+            p = replace(previous, ego=self.ego.state, time=time)
             events = ["blocked"]
         else:
-            if self._traffic_on:
-                self._maintain_traffic()
-            self._perceive()
-            events = self._infractions(prev_front)
-        p = self.perception
-
-        if p.s > self.stats.best_s + task.progress_epsilon:
-            self.stats.best_s = p.s
-            self.stats.last_progress_time = self.time
-        arrived = p.s >= route.length - 1.0
-        if abs(p.lateral) > task.max_route_deviation:
-            events.append("route_deviation")
-        if (
-            self.time - self.stats.last_progress_time > task.blocked_time
-            and "blocked" not in events
-        ):
-            events.append("blocked")
-        for e in events:
-            self.stats.infractions[e] = self.stats.infractions.get(e, 0) + 1
-        violation = any(e in PENALTY for e in events)
-        terminated = arrived or bool(events)
-        truncated = not terminated and self.time >= self.max_time
-
-        terms = self._reward_terms(steer_target, arrived, violation)
-        reward = float(sum(terms.values()))
-        self.stats.episode_return += reward
-        info: dict[str, Any] = {"revealed": False, "reward_terms": terms, "events": events}
-        if terminated or truncated:
-            self.stats.termination = (
-                "destination" if arrived else (events[0] if events else "time_limit")
+            p = perceive(
+                previous.trip, self.task, self.ego.state, time, agents, light_state, previous
             )
-            info.update(self.episode_metrics())
-        return self._observation(), reward, terminated, truncated, info
-
-    def _maintain_traffic(self) -> None:
-        """Every second, top the vehicles (ego excluded, waiting insertions included) and the
-        pedestrians up to their counts."""
-        if self.stats.steps % 10 == 0:
-            ego = (self.ego.state.x, self.ego.state.y)
-            present = (
-                libsumo.vehicle.getIDCount() - 1 + len(libsumo.simulation.getPendingVehicles())
-            )
-            for _ in range(max(0, self.traffic.vehicles - present)):
-                self._spawn_vehicle(ego)
-            missing = self.traffic.pedestrians - libsumo.person.getIDCount()
-            for _ in range(max(0, missing)):
-                self._spawn_pedestrian(ego)
-
-    # ------------------------------------------------------------------------ perception
-
-    def _perceive(self) -> None:
-        assert self.route is not None
-        route, st, c = self.route, self.ego.state, self.ego_cfg
-        p = Perception()
-        # Ego on the route: nearest resampled point in a forward window (the ego never reverses).
-        prev = self.perception.index
-        # The ego moves at most 1.5 m per step (15 m/s); the window allows for drift.
-        lo, hi = max(0, prev - 3), min(len(route.xs), prev + 8)
-        best, best_d = prev, math.inf
-        for i in range(lo, hi):
-            d = (route.xs[i] - st.x) ** 2 + (route.ys[i] - st.y) ** 2
-            if d < best_d:
-                best, best_d = i, d
-        p.index = best
-        h = route.headings[best]
-        dx, dy = st.x - route.xs[best], st.y - route.ys[best]
-        along = dx * math.cos(h) + dy * math.sin(h)
-        p.s = min(route.length, max(0.0, best * SPACING + along))
-        p.lateral = -dx * math.sin(h) + dy * math.cos(h)
-        p.heading_error = wrap_angle(h - st.yaw)
-
-        results = libsumo.vehicle.getContextSubscriptionResults(EGO)
-        for aid, r in results.items():
-            if aid == EGO:
-                continue
-            x, y = r[_POSITION]
-            yaw = math.radians(90.0 - r[_ANGLE])  # SUMO: degrees clockwise from north
-            if aid[0] == "p":
-                p.pedestrians.append(
-                    Agent(aid, x, y, yaw, r[_SPEED], PEDESTRIAN_SIZE, PEDESTRIAN_SIZE)
-                )
-            else:
-                length = r[_LENGTH]
-                # SUMO reports the front bumper; our boxes are centred.
-                x -= 0.5 * length * math.cos(yaw)
-                y -= 0.5 * length * math.sin(yaw)
-                p.vehicles.append(Agent(aid, x, y, yaw, r[_SPEED], length, r[_WIDTH]))
-        self._project(p)
-        self._update_visibility(p)
-
-        front = p.s + 0.5 * c.length
-        for k, stop in enumerate(route.stops):
-            served = stop.control == "stop" and k in self.served_stops
-            if stop.s >= front - 0.5 and not served and stop.control in ("light", "stop"):
-                p.next_stop = stop
-                if stop.control == "light":
-                    state = libsumo.trafficlight.getRedYellowGreenState(stop.tl)
-                    p.light_state = state[stop.link_index]
-                break
-        self.perception = p
-
-    def _project(self, p: Perception) -> None:
-        """Route coordinates of the agents near the ego, and the leader and pedestrian that
-        block the ego's path (their box overlaps the corridor swept by the ego's width)."""
-        assert self.route is not None
-        route, c = self.route, self.ego_cfg
-        agents = p.vehicles + p.pedestrians
-        if not agents:
-            return
-        lo = max(0, p.index - 30)
-        hi = min(len(route.xs), p.index + int(CONTEXT_RANGE / SPACING) + 1)
-        rx = self._route_xy[0, lo:hi]
-        ry = self._route_xy[1, lo:hi]
-        ax = np.asarray([a.x for a in agents])
-        ay = np.asarray([a.y for a in agents])
-        d2 = (ax[:, None] - rx[None, :]) ** 2 + (ay[:, None] - ry[None, :]) ** 2
-        nearest = np.argmin(d2, axis=1) + lo
-        last = len(route.xs) - 1
-        ego_front = p.s + 0.5 * c.length
-        # The ego's half-extent across the route grows with its heading error (in turns).
-        he = p.heading_error
-        ego_across = 0.5 * (c.length * abs(math.sin(he)) + c.width * abs(math.cos(he)))
-        for a, i in zip(agents, nearest.tolist(), strict=True):
-            h = route.headings[i]
-            dx, dy = a.x - route.xs[i], a.y - route.ys[i]
-            a.s = i * SPACING + dx * math.cos(h) + dy * math.sin(h)
-            a.lateral = -dx * math.sin(h) + dy * math.cos(h)
-            rel = a.yaw - h
-            ext_along = 0.5 * (a.length * abs(math.cos(rel)) + a.width * abs(math.sin(rel)))
-            ext_across = 0.5 * (a.length * abs(math.sin(rel)) + a.width * abs(math.cos(rel)))
-            if a.s - ext_along <= ego_front - 0.5 * c.length or i == lo or (i == hi - 1 < last):
-                continue  # behind the ego's centre, or beyond the projected window
-            gap = a.s - ext_along - ego_front
-            offset = abs(a.lateral - p.lateral)
-            if a.length == PEDESTRIAN_SIZE:
-                if offset < ego_across + 0.7 + ext_across and gap < p.pedestrian_gap:
-                    p.pedestrian, p.pedestrian_gap = a, max(0.0, gap)
-            elif offset < ego_across + 0.3 + ext_across and gap < p.leader_gap:
-                p.leader, p.leader_gap = a, max(0.0, gap)
-
-    def _update_visibility(self, p: Perception) -> None:
-        """Drivers notice the ego at junctions only within their (hidden) visibility range:
-        farther away, SUMO's junction model ignores it (``junctionModel.ignoreIDs``), so
-        short-sighted drivers enter junctions in front of the ego."""
-        st = self.ego.state
-        for a in p.vehicles:
-            kind = self._vehicle_type.get(a.id)
-            if kind is None:
-                continue
-            ignore = math.hypot(a.x - st.x, a.y - st.y) > self._driver_visibility[kind]
-            if self._ignoring.get(a.id, False) != ignore:
-                libsumo.vehicle.setParameter(a.id, "junctionModel.ignoreIDs", EGO if ignore else "")
-                self._ignoring[a.id] = ignore
-
-    # ------------------------------------------------------------------- rules, reward
-
-    def _infractions(self, prev_front: float) -> list[str]:
-        assert self.route is not None
-        p, st, c, task = self.perception, self.ego.state, self.ego_cfg, self.task
-        events: list[str] = []
-        ego_box: Box = (st.x, st.y, st.yaw, c.length, c.width)
-        reach = 0.5 * math.hypot(c.length, c.width)
-        for a in p.vehicles:
-            near = math.hypot(a.x - st.x, a.y - st.y) < reach + 0.5 * math.hypot(a.length, a.width)
-            if near and boxes_overlap(ego_box, a.box):
-                events.append("collision_vehicle")
-                break
-        # A walker stepping into the standing ego is not the ego's collision: SUMO's walkers
-        # do not see vehicles that stand on crossings and walk through them.
-        for a in p.pedestrians if st.speed > 0.0 else ():
-            if math.hypot(a.x - st.x, a.y - st.y) < reach + 0.5 and boxes_overlap(ego_box, a.box):
-                events.append("collision_pedestrian")
-                break
-        if off_paved(self._paved, box_corners(ego_box)):
-            events.append("collision_static")
-
-        front = p.s + 0.5 * c.length
-        for k, stop in enumerate(self.route.stops):
-            in_zone = 0.0 <= stop.s - front <= task.stop_zone
-            if stop.control == "stop" and in_zone and st.speed <= task.stop_speed:
-                self.served_stops.add(k)
-            if prev_front < stop.s <= front and abs(p.lateral) < 5.0:
-                if stop.control == "light":
-                    state = libsumo.trafficlight.getRedYellowGreenState(stop.tl)[stop.link_index]
-                    if state in RED_STATES:
-                        events.append("red_light")
-                elif stop.control == "stop" and k not in self.served_stops:
-                    events.append("stop_sign")
-        return events
-
-    def desired_speed(self) -> float:
-        """v_desired of r_speed (m/s): the route's speed profile (limits, curves), lowered to
-        stop ``hazard_margin`` m before a leader, pedestrian, red light or unserved stop sign
-        at ``comfort_decel``."""
-        p, task = self.perception, self.task
-        v = self.profile[min(p.index, len(self.profile) - 1)]
-        hazards = [p.leader_gap, p.pedestrian_gap]
-        if p.next_stop is not None:
-            dist = p.next_stop.s - (p.s + 0.5 * self.ego_cfg.length)
-            if p.next_stop.control == "stop" or p.light_state in STOP_SIGNAL_STATES:
-                hazards.append(dist)
-        for d in hazards:
-            if d < math.inf:
-                v = min(v, math.sqrt(2.0 * task.comfort_decel * max(0.0, d - task.hazard_margin)))
-        if p.leader is not None and p.leader_gap < 3.0 * task.hazard_margin:
-            v = max(min(v, p.leader.speed), 0.0)
-        return v
-
-    def _reward_terms(
-        self, steer_target: float, arrived: bool, violation: bool
-    ) -> dict[str, float]:
-        p, task = self.perception, self.task
-        v = self.ego.state.speed
-        terms = {
-            "speed": 1.0 - abs(v - self.desired_speed()) / self.ego_cfg.max_speed,
-            "position": -0.5 * abs(p.lateral),
-            "rotation": -abs(p.heading_error),
-            "action": -task.action_penalty
-            if abs(steer_target - self._prev_steer_target) > task.steer_change
-            else 0.0,
-            "terminal": task.terminal_reward
-            if arrived
-            else (-task.terminal_reward if violation else 0.0),
-        }
-        self._prev_steer_target = steer_target
-        return terms
-
-    # ---------------------------------------------------------------------- observation
-
-    def _observation(self) -> np.ndarray:
-        assert self.route is not None
-        p, st, route, w = self.perception, self.ego.state, self.route, self.weather
-        rng = self.np_random
-        rng_max = w.perception_range
-        obs = list(OBS_DEFAULTS)
-        obs[0] = st.speed
-        distances: list[int] = []
-        if p.leader is not None and p.leader_gap <= rng_max:
-            h = route.headings[min(int(p.leader.s / SPACING), len(route.headings) - 1)]
-            obs[1] = p.leader_gap
-            obs[2] = p.leader.speed * math.cos(p.leader.yaw - h) - st.speed
-            distances.append(1)
-        if p.pedestrian is not None and p.pedestrian_gap <= rng_max:
-            h = route.headings[min(max(int(p.pedestrian.s / SPACING), 0), len(route.headings) - 1)]
-            obs[3] = p.pedestrian_gap
-            obs[4] = p.pedestrian.speed * math.cos(p.pedestrian.yaw - h) - st.speed
-            distances.append(3)
-        # Nearest vehicle per 90-degree sector of the ego frame: centre distance and range rate.
-        c, s = math.cos(st.yaw), math.sin(st.yaw)
-        evx, evy = st.speed * c, st.speed * s
-        nearest = [math.inf] * 4  # front, rear, left, right
-        for a in p.vehicles:
-            dx, dy = a.x - st.x, a.y - st.y
-            dist = math.hypot(dx, dy)
-            if dist > rng_max or dist <= 0.0:
-                continue
-            fx, fy = dx * c + dy * s, -dx * s + dy * c
-            sector = (0 if fx > 0 else 1) if abs(fx) >= abs(fy) else (2 if fy > 0 else 3)
-            if dist < nearest[sector]:
-                nearest[sector] = dist
-                rvx = a.speed * math.cos(a.yaw) - evx
-                rvy = a.speed * math.sin(a.yaw) - evy
-                obs[5 + 2 * sector] = dist
-                obs[6 + 2 * sector] = (dx * rvx + dy * rvy) / dist
-        distances += [5 + 2 * k for k in range(4) if nearest[k] < math.inf]
-        front = p.s + 0.5 * self.ego_cfg.length
-        if p.next_stop is not None:
-            dist = p.next_stop.s - front
-            if 0.0 <= dist + 0.5 <= rng_max:
-                if p.next_stop.control == "light" and p.light_state in STOP_SIGNAL_STATES:
-                    obs[13] = max(0.0, dist)
-                    distances.append(13)
-                elif p.next_stop.control == "stop":
-                    obs[14] = max(0.0, dist)
-                    distances.append(14)
-        obs[15] = p.heading_error
-        obs[16] = p.lateral
-        last = len(route.xs) - 1
-        for k in range(N_WAYPOINTS):
-            i = min(last, p.index + round((k + 1) * WAYPOINT_SPACING / SPACING))
-            dx, dy = route.xs[i] - st.x, route.ys[i] - st.y
-            obs[17 + 2 * k] = dx * c + dy * s
-            obs[18 + 2 * k] = -dx * s + dy * c
-        if w.observation_noise > 0.0 and distances:
-            noise = rng.normal(0.0, w.observation_noise, (len(distances), 2))
-            for i, (nd, nv) in zip(distances, noise.tolist(), strict=True):
-                obs[i] = min(D_MAX, max(0.0, obs[i] + nd))
-                obs[i + 1] = obs[i + 1] + 0.1 * nv if i < 13 else obs[i + 1]
-        return np.asarray(obs, dtype=np.float32)
-
-    # -------------------------------------------------------------------------- metrics
-
-    def episode_metrics(self) -> dict[str, Any]:
-        """The CARLA leaderboard 1.0 metrics of the episode so far (RC and DS in %)."""
-        assert self.route is not None
-        s = self.stats
-        completion = 100.0 * min(1.0, s.best_s / self.route.length) if self.route.length else 0.0
-        if s.termination == "destination":
-            completion = 100.0
-        penalty = 1.0
-        for kind, coefficient in PENALTY.items():
-            penalty *= coefficient ** s.infractions.get(kind, 0)
-        crash = any(s.infractions.get(k, 0) for k in PENALTY if k.startswith("collision"))
-        return {
-            "success": s.termination == "destination",
-            "crash": bool(crash),
-            "route_completion": completion,
-            "infraction_penalty": penalty,
-            "driving_score": completion * penalty,
-            "infractions": {
-                k: s.infractions.get(k, 0) for k in (*PENALTY, "route_deviation", "blocked")
-            },
-            "normalized_reward": s.episode_return / max(1, s.steps),
-            "episode_return": s.episode_return,
-            "episode_length": s.steps,
-            "route_length": self.route.length,
-            "termination": s.termination,
-            "town": self.town_name,
-            "weather": self.weather.name,
-        }
+            events = referee.infractions(previous, p, light_state)
+        self._perception = p
+        reward, terminated, truncated, info = referee.judge(p, events, steer_target)
+        obs = observe(p, self.np_random)
+        return obs, reward, terminated, truncated, {"revealed": False, **info}
 
     # --------------------------------------------------------------------------- render
 
@@ -851,33 +260,8 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        from unrest.envs.town.render import TopDownRenderer
-
-        if self._renderer is None or self._renderer.town != self.town_name:
-            self._renderer = TopDownRenderer(self.town_name)
-        return self._renderer.frame(self)
-
-
-@functools.cache
-def _sidewalks(town: str) -> tuple[Lane, ...]:
-    """Sidewalk lanes of a town, in id order (where pedestrians start and end)."""
-    town_map = load_map(town)
-    return tuple(
-        town_map.lanes[k] for k in sorted(town_map.lanes) if town_map.lanes[k].kind == "sidewalk"
-    )
-
-
-def speed_profile(route: Route, lat_accel: float, decel: float) -> list[float]:
-    """Highest comfortable speed at each route point (m/s): the lane limit, curve speed
-    sqrt(lat_accel / curvature), and a backward pass so that every drop is reached by braking
-    at ``decel``."""
-    n = len(route.xs)
-    v = list(route.limits)
-    for i in range(n):
-        dh = wrap_angle(route.headings[min(i + 2, n - 1)] - route.headings[max(i - 2, 0)])
-        curvature = abs(dh) / (4.0 * SPACING)
-        if curvature > 1e-4:
-            v[i] = min(v[i], math.sqrt(lat_accel / curvature))
-    for i in range(n - 2, -1, -1):
-        v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * decel * SPACING))
-    return v
+        p = self.perception
+        if self._renderer is None or self._renderer.town != p.trip.town.name:
+            self._renderer = TopDownRenderer(p.trip.town.name)
+        scene = self.sim.scene(p.ego.x, p.ego.y, self._renderer.reach)
+        return self._renderer.frame(p, scene, self.stats.best_s, self.caption)
