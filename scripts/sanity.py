@@ -41,6 +41,13 @@ TASKS: dict[str, dict[str, Any]] = {
                          "sample": False, "env_kwargs": {
                              "p_aggressive": 0.35, "crash_penalty": 8.0, "accel_noise_std": 0.4,
                              "appear_ttc_range": [2.6, 3.4], "cross_speed_range": [9.0, 12.0]}},
+    # Defined after the first held-out junction had been used to find that the paper's
+    # step-flag predictor misses revealing states (docs/method.md §5): the second held-out
+    # task, on which nothing was looked at before its final run.
+    "junction-heldout-2": {"env": "unrest/ToyDriving-v0", "episodes": 400, "target": None,
+                           "sample": False, "env_kwargs": {
+                               "p_aggressive": 0.6, "reveal_ttc": 1.2, "arrival_jitter": 0.3,
+                               "cross_speed_range": [7.0, 10.0], "time_cost": 0.03}},
 }  # fmt: skip
 
 PUBLISHED = {

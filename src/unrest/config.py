@@ -195,6 +195,14 @@ class PredictorConfig:
     kind: Literal["kdtree", "network", "heuristic"] = option(
         "kdtree", "'kdtree' (paper), 'network' (a classifier) or 'heuristic' (state dimensions)"
     )
+    target: Literal["part", "step"] = option(
+        "part",
+        "what u_psi flags: 'part', states that training put in uncertain parts (the kdtree "
+        "flags when most of the k nearest dataset states are in one), so the dummy token "
+        "covers at test time what it covered in training; 'step' (the paper), states whose "
+        "own u_t exceeds eps (the kdtree: the mean u of the k nearest), which flags only the "
+        "step that reveals a hidden outcome, not the steps after it",
+    )
     neighbours: int = option(5, "k nearest dataset states whose mean u is the estimate", ge=1)
     knn_backend: Literal["auto", "ivf", "hnsw", "kdtree", "exact"] = option(
         "auto",
@@ -239,9 +247,10 @@ class PlannerConfig:
     global_quantile: float = option(0.5, "quantile of the 'quantile' global target", ge=0.0, le=1.0)
     hold_uncertain: int = option(
         0,
-        "steps the dummy token is kept once the predictor flags a state: 0 is the run's c "
-        "(segmentation.min_uncertain), as training's uncertain parts last at least c steps; "
-        "1 is Algorithm 1 (every state on its own)",
+        "steps the dummy token is kept once the predictor flags a state: 0 follows the "
+        "predictor's target (1 when it flags uncertain parts; the run's c, "
+        "segmentation.min_uncertain, when it flags uncertain steps, as training's parts last "
+        "c steps past each); 1 is Algorithm 1 (every state on its own)",
         ge=0,
     )
     deterministic: bool = option(

@@ -16,6 +16,7 @@ from unrest.data.windows import QUANTILE_LEVELS, pack, timestep_quantiles
 from unrest.pipeline.benchmark import ENTRIES
 from unrest.pipeline.fit import RunDirError, fit, load_decision_model, load_npz
 from unrest.planning.planner import load_batch_planner
+from unrest.uncertainty.predictors import KNNPredictor
 from unrest.uncertainty.segment import span_statistics, typical_reset_span
 
 
@@ -150,10 +151,28 @@ def test_the_planner_resets_to_a_span_the_policy_was_trained_on(fitted) -> None:
     assert paper.reset_span == 10
 
 
-def test_the_dummy_token_is_held_for_the_runs_c_by_default(fitted) -> None:
-    run, _, config = fitted
-    assert load_batch_planner(run).hold == config.segmentation.min_uncertain == 3
-    assert load_batch_planner(run, hold_uncertain=1).hold == 1
+def test_the_predictor_flags_the_states_training_put_in_uncertain_parts(fitted) -> None:
+    run, _, _ = fitted
+    labels = load_npz(run / "uncertainty" / "labels.npz")
+    planner = load_batch_planner(run)
+    predictor = planner.predictor
+    assert isinstance(predictor, KNNPredictor)
+    np.testing.assert_array_equal(predictor.u, labels["in_uncertain_part"].astype(np.float32))
+    assert predictor.eps == 0.5
+    # A flagged part needs no hold: the flags already cover it.
+    assert planner.hold == 1
+
+
+def test_flags_of_uncertain_steps_are_held_for_the_runs_c(fitted, tmp_path: Path) -> None:
+    _, dataset, config = fitted
+    config = replace(config, predictor=replace(config.predictor, target="step"))
+    fit(config, dataset, tmp_path / "step", progress=False)
+    labels = load_npz(tmp_path / "step" / "uncertainty" / "labels.npz")
+    planner = load_batch_planner(tmp_path / "step")
+    assert isinstance(planner.predictor, KNNPredictor)
+    np.testing.assert_allclose(planner.predictor.u, labels["u"].astype(np.float32))
+    assert planner.hold == config.segmentation.min_uncertain == 3
+    assert load_batch_planner(tmp_path / "step", hold_uncertain=1).hold == 1
 
 
 def test_truncated_returns_learn_the_certain_steps_labels(fitted) -> None:

@@ -11,7 +11,9 @@ Each section answers one way an UNREST run can fail while every loss looks fine:
 * ``labels``: u_t at t = 0 (the empty-history step that is never labelled) against eps, the
   shares of uncertain steps and of steps in uncertain parts, and those shares per timestep.
 * ``flagging``: the share of the data's states the test-time predictor flags (leave-one-out
-  when ``--data`` is the run's own data) against the share labelled uncertain, with its recall.
+  when ``--data`` is the run's own data) against the share of what it is meant to flag
+  (steps in uncertain parts, or uncertain steps with ``predictor.target = step``), with its
+  recall.
 * ``rollouts`` (with ``--env``): per planner step, the global-return bin fed against the bin of
   the return actually realised from there, the share of steps whose fed bin holds < 1% of the
   training steps, the share of steps on the dummy token, and the spans asked for.
@@ -292,9 +294,11 @@ def diagnose(
         }
         if config.planner.guided and (run / "predictor" / "done.json").is_file():
             flags = leave_one_out_flags(load_predictor(run / "predictor"), packed.states, own)
-            labelled_uncertain = labels["uncertain_step"].astype(bool)
+            target = "in_uncertain_part" if config.predictor.target == "part" else "uncertain_step"
+            labelled_uncertain = labels[target].astype(bool)
             report["flagging"] = {
                 "leave_one_out": bool(own),
+                "target": config.predictor.target,
                 "share_flagged": float(flags.mean()),
                 "share_labelled_uncertain": float(labelled_uncertain.mean()),
                 "recall": float(flags[labelled_uncertain].mean())

@@ -593,23 +593,27 @@ def stage_predictor(ctx: FitContext) -> dict[str, Any]:
     labels = load_npz(ctx.stage_dir("uncertainty") / "labels.npz")
     eps = float(read_json(ctx.stage_dir("uncertainty") / "done.json")["eps"])
     states = ctx.packed.states
+    # 'part' (default): flag the states the policy was trained on with the dummy token; the
+    # paper's 'step' flags only the state that reveals an outcome (its own u is high), while
+    # the steps after it, inside the same uncertain part, have a low u and go unflagged.
+    part = cfg.target == "part"
+    flags = labels["in_uncertain_part" if part else "uncertain_step"].astype(bool)
     predictor: KNNPredictor | NetworkPredictor | HeuristicPredictor
     if cfg.kind == "kdtree":
-        predictor = KNNPredictor(states, labels["u"], eps, cfg.neighbours, backend=cfg.knn_backend)
+        values, threshold = (flags.astype(np.float64), 0.5) if part else (labels["u"], eps)
+        predictor = KNNPredictor(states, values, threshold, cfg.neighbours, backend=cfg.knn_backend)
     elif cfg.kind == "network":
         predictor = NetworkPredictor.fit(
-            states, labels["uncertain_step"], cfg.network_hidden, cfg.network_steps, ctx.config.seed
+            states, flags, cfg.network_hidden, cfg.network_steps, ctx.config.seed
         )
     else:
-        predictor = HeuristicPredictor.fit(states, labels["uncertain_step"], cfg.heuristic_dims)
+        predictor = HeuristicPredictor.fit(states, flags, cfg.heuristic_dims)
     predictor.save(directory)
     sample = np.random.default_rng(ctx.config.seed).choice(
         len(states), size=min(2000, len(states)), replace=False
     )
-    agreement = float(
-        (predictor.uncertain(states[sample]) == labels["uncertain_step"][sample]).mean()
-    )
-    return {"kind": cfg.kind, "agreement_with_labels": agreement}
+    agreement = float((predictor.uncertain(states[sample]) == flags[sample]).mean())
+    return {"kind": cfg.kind, "target": cfg.target, "agreement_with_labels": agreement}
 
 
 def stage_baseline(ctx: FitContext) -> dict[str, Any]:

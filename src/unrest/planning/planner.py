@@ -18,8 +18,10 @@ time is one it was trained on (each a ``PlannerConfig`` option; docs/method.md):
 
 * step 2 resets to the span that a tenth of the training's certain chunks reach, not to H,
   when the data's certain parts are shorter than H (``reset_span``);
-* step 3 keeps the dummy token c steps after a flagged state, as the training's uncertain
-  parts do (``hold_uncertain``; 1 is Algorithm 1);
+* step 3's u_psi flags the states that training put in uncertain parts, not only the state
+  whose own u_t was high (``predictor.target``); with the paper's step flags the dummy token
+  is kept c steps after each, as training's parts last c steps past their last uncertain
+  step (``hold_uncertain``; 1 is Algorithm 1);
 * the global-return one-hot reads the median of the data's global returns at the same
   timestep, not R_t counted down from the highest episode return, which sits in bins that
   hold one or two training episodes (``global_target``);
@@ -396,7 +398,9 @@ def load_batch_planner(
         predictor=predictor,
         uncertain_policy=uncertain_policy,
         global_targets=global_targets,
-        min_uncertain=config.segmentation.min_uncertain,
+        # Flags of uncertain steps are held for c steps, as an uncertain part lasts c steps past
+        # its last uncertain step; flags of uncertain parts already cover the part.
+        min_uncertain=config.segmentation.min_uncertain if config.predictor.target == "step" else 1,
     )
 
 
