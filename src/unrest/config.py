@@ -247,10 +247,10 @@ class PlannerConfig:
     global_quantile: float = option(0.5, "quantile of the 'quantile' global target", ge=0.0, le=1.0)
     hold_uncertain: int = option(
         0,
-        "steps the dummy token is kept once the predictor flags a state: 0 follows the "
-        "predictor's target (1 when it flags uncertain parts; the run's c, "
-        "segmentation.min_uncertain, when it flags uncertain steps, as training's parts last "
-        "c steps past each); 1 is Algorithm 1 (every state on its own)",
+        "steps the dummy token is kept once the predictor flags a state: 0 is the hold the fit "
+        "calibrated, the smallest (at most c) whose dummy token covers 90% of the training "
+        "episodes' uncertain-part steps under leave-one-out flags; 1 is Algorithm 1 (every "
+        "state on its own)",
         ge=0,
     )
     deterministic: bool = option(

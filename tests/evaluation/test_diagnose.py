@@ -13,9 +13,9 @@ import torch
 from tests.pipeline.test_cli import TINY, invoke, toy_data, unrest_run  # noqa: F401 (fixtures)
 from unrest.data.io import load_dataset
 from unrest.data.windows import pack
-from unrest.evaluation.diagnose import condition_sensitivity, leave_one_out_flags
+from unrest.evaluation.diagnose import condition_sensitivity
 from unrest.pipeline.fit import load_decision_model, load_npz
-from unrest.uncertainty.predictors import KNNPredictor
+from unrest.uncertainty.predictors import KNNPredictor, leave_one_out_flags
 
 
 def test_diagnose_writes_every_section_and_report_draws_it(unrest_run: Path, toy_data: Path):  # noqa: F811
@@ -61,13 +61,11 @@ def test_leave_one_out_flags_match_a_loop() -> None:
     states = rng.normal(size=(300, 3)).astype(np.float32)
     u = (rng.random(300) < 0.2) * 5.0
     predictor = KNNPredictor(states, u, eps=1.0, neighbours=4, backend="exact")
-    flags = leave_one_out_flags(predictor, states, own=True)
+    flags = leave_one_out_flags(predictor, states, np.arange(300))
     for i in range(0, 300, 7):
         d = ((states - states[i]) ** 2).sum(axis=1)
         d[i] = np.inf
         assert flags[i] == (u[np.argsort(d)[:4]].mean() > 1.0), i
-    # Asked about other states, nothing is left out.
-    other = rng.normal(size=(50, 3)).astype(np.float32)
-    np.testing.assert_array_equal(
-        leave_one_out_flags(predictor, other, own=False), predictor.uncertain(other)
-    )
+    # A subset of its states, named by their rows: each still leaves only itself out.
+    rows = np.arange(5, 300, 11)
+    np.testing.assert_array_equal(leave_one_out_flags(predictor, states[rows], rows), flags[rows])

@@ -16,8 +16,8 @@ from unrest.data.windows import QUANTILE_LEVELS, pack, timestep_quantiles
 from unrest.pipeline.benchmark import ENTRIES
 from unrest.pipeline.fit import RunDirError, fit, load_decision_model, load_npz
 from unrest.planning.planner import load_batch_planner
-from unrest.uncertainty.predictors import KNNPredictor
-from unrest.uncertainty.segment import span_statistics, typical_reset_span
+from unrest.uncertainty.predictors import KNNPredictor, leave_one_out_flags
+from unrest.uncertainty.segment import hold_coverage, span_statistics, typical_reset_span
 
 
 def test_span_statistics_match_a_loop_over_spans() -> None:
@@ -159,11 +159,40 @@ def test_the_predictor_flags_the_states_training_put_in_uncertain_parts(fitted) 
     assert isinstance(predictor, KNNPredictor)
     np.testing.assert_array_equal(predictor.u, labels["in_uncertain_part"].astype(np.float32))
     assert predictor.eps == 0.5
-    # A flagged part needs no hold: the flags already cover it.
-    assert planner.hold == 1
+    done = json.loads((run / "predictor" / "done.json").read_text())
+    assert planner.hold == done["hold"]
 
 
-def test_flags_of_uncertain_steps_are_held_for_the_runs_c(fitted, tmp_path: Path) -> None:
+def test_the_calibrated_hold_is_the_shortest_that_covers_the_uncertain_parts(fitted) -> None:
+    run, _, config = fitted
+    done = json.loads((run / "predictor" / "done.json").read_text())
+    labels = load_npz(run / "uncertainty" / "labels.npz")
+    planner = load_batch_planner(run)
+    rows = np.arange(len(labels["u"]))  # the tiny run's episodes are all under 50k steps
+    flags = leave_one_out_flags(planner.predictor, planner.predictor.states, rows)
+    part, episode = labels["in_uncertain_part"].astype(bool), labels["episode_id"]
+    holds = np.arange(1, config.segmentation.min_uncertain + 1)
+    covered, _ = hold_coverage(flags, part, episode, holds)
+    good = holds[covered >= 0.9]
+    assert done["hold"] == (good[0] if good.size else holds[-1])
+    assert done["hold_covers_uncertain_parts"] == pytest.approx(covered[done["hold"] - 1])
+
+
+def test_hold_coverage_matches_a_loop() -> None:
+    rng = np.random.default_rng(1)
+    episode = np.repeat(np.arange(6), 15)
+    flags, part = rng.random(90) < 0.15, rng.random(90) < 0.4
+    covered, certain = hold_coverage(flags, part, episode, np.array([1, 3]))
+    for i, hold in enumerate((1, 3)):
+        cover = np.zeros(90, bool)
+        for t in range(90):
+            lo = max(t - hold + 1, 15 * episode[t])
+            cover[t] = flags[lo : t + 1].any()
+        assert covered[i] == pytest.approx(cover[part].mean())
+        assert certain[i] == pytest.approx(cover[~part].mean())
+
+
+def test_the_papers_step_flags_stay_one_setting_away(fitted, tmp_path: Path) -> None:
     _, dataset, config = fitted
     config = replace(config, predictor=replace(config.predictor, target="step"))
     fit(config, dataset, tmp_path / "step", progress=False)
@@ -171,7 +200,8 @@ def test_flags_of_uncertain_steps_are_held_for_the_runs_c(fitted, tmp_path: Path
     planner = load_batch_planner(tmp_path / "step")
     assert isinstance(planner.predictor, KNNPredictor)
     np.testing.assert_allclose(planner.predictor.u, labels["u"].astype(np.float32))
-    assert planner.hold == config.segmentation.min_uncertain == 3
+    done = json.loads((tmp_path / "step" / "predictor" / "done.json").read_text())
+    assert planner.hold == done["hold"] and done["target"] == "step"
     assert load_batch_planner(tmp_path / "step", hold_uncertain=1).hold == 1
 
 

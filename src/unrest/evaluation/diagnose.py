@@ -47,7 +47,7 @@ from unrest.pipeline.fit import (
 )
 from unrest.planning.planner import load_batch_planner
 from unrest.uncertainty.estimate import label_uncertainty
-from unrest.uncertainty.predictors import KNNPredictor, load_predictor
+from unrest.uncertainty.predictors import leave_one_out_flags, load_predictor
 
 RARE_BIN = 0.01  # a one-hot bin holding less than this share of training steps is "rare"
 TIMESTEP_BINS = 40
@@ -152,25 +152,6 @@ def _by_timestep(timestep: np.ndarray, values: np.ndarray) -> dict[str, list[flo
     total = np.bincount(which, weights=values.astype(np.float64), minlength=len(edges) - 1)
     share = np.where(count > 0, total / np.maximum(count, 1), np.nan)
     return {"timestep": edges[:-1].tolist(), "share": [float(v) for v in share]}
-
-
-def leave_one_out_flags(predictor: Any, states: np.ndarray, own: bool) -> np.ndarray:
-    """[N] the predictor's flags; for a kNN predictor asked about its own states, each
-    state's own entry is left out of its neighbours (else every labelled state votes for
-    itself)."""
-    if not (own and isinstance(predictor, KNNPredictor)):
-        return np.asarray(predictor.uncertain(states), bool)
-    flags = np.empty(len(states), bool)
-    for lo in range(0, len(states), 4096):
-        q = states[lo : lo + 4096]
-        idx = predictor.index.query(q, predictor.k + 1)  # [B, k + 1]
-        rows = np.arange(lo, lo + len(q))[:, None]
-        keep = idx != rows
-        # Drop the query's own index where found, else the farthest neighbour.
-        keep[~keep.any(axis=1) | (keep.sum(axis=1) > predictor.k), -1] = False
-        u = np.where(keep, predictor.u[idx], 0.0).sum(axis=1) / predictor.k
-        flags[lo : lo + len(q)] = u > predictor.eps
-    return flags
 
 
 def rollout_conditions(
@@ -293,7 +274,12 @@ def diagnose(
             },
         }
         if config.planner.guided and (run / "predictor" / "done.json").is_file():
-            flags = leave_one_out_flags(load_predictor(run / "predictor"), packed.states, own)
+            predictor = load_predictor(run / "predictor")
+            flags = (
+                leave_one_out_flags(predictor, packed.states, np.arange(packed.n_steps))
+                if own
+                else np.asarray(predictor.uncertain(packed.states), bool)
+            )
             target = "in_uncertain_part" if config.predictor.target == "part" else "uncertain_step"
             labelled_uncertain = labels[target].astype(bool)
             report["flagging"] = {

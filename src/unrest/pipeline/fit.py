@@ -51,9 +51,11 @@ from unrest.uncertainty.predictors import (
     HeuristicPredictor,
     KNNPredictor,
     NetworkPredictor,
+    leave_one_out_flags,
 )
 from unrest.uncertainty.segment import (
     fixed_horizon_episode,
+    hold_coverage,
     segment_episode,
     span_statistics,
     typical_reset_span,
@@ -613,7 +615,40 @@ def stage_predictor(ctx: FitContext) -> dict[str, Any]:
         len(states), size=min(2000, len(states)), replace=False
     )
     agreement = float((predictor.uncertain(states[sample]) == flags[sample]).mean())
-    return {"kind": cfg.kind, "target": cfg.target, "agreement_with_labels": agreement}
+    return {
+        "kind": cfg.kind,
+        "target": cfg.target,
+        "agreement_with_labels": agreement,
+        **calibrate_hold(ctx, predictor, labels["in_uncertain_part"].astype(bool)),
+    }
+
+
+HOLD_COVERAGE = 0.9  # share of the training's uncertain-part steps the dummy token must cover
+
+
+def calibrate_hold(ctx: FitContext, predictor: Any, in_part: np.ndarray) -> dict[str, Any]:
+    """The planner's default dummy-token hold: the smallest h (at most c) such that holding
+    the dummy token h steps after each flag covers HOLD_COVERAGE of the training's steps in
+    uncertain parts, measured on whole training episodes (up to 50k steps) with leave-one-out
+    flags. A single test-time flag covers less than a part: flags flicker where neighbours
+    straddle a part's border, and the paper's step flags mark only a part's revealing step."""
+    packed, c = ctx.packed, ctx.config.segmentation.min_uncertain
+    rng = np.random.default_rng([ctx.config.seed, 29])
+    order = rng.permutation(int(packed.episode_id.max()) + 1)
+    lengths = np.bincount(packed.episode_id)
+    chosen = order[: max(1, int(np.searchsorted(np.cumsum(lengths[order]), 50_000)) + 1)]
+    rows = np.flatnonzero(np.isin(packed.episode_id, chosen))
+    flags = leave_one_out_flags(predictor, packed.states[rows], rows)
+    holds = np.arange(1, c + 1)
+    parts, certain = hold_coverage(flags, in_part[rows], packed.episode_id[rows], holds)
+    enough = np.flatnonzero(parts >= HOLD_COVERAGE)
+    hold = int(holds[enough[0]]) if enough.size else c
+    return {
+        "hold": hold,
+        "hold_covers_uncertain_parts": float(parts[hold - 1]),
+        "hold_covers_certain_steps": float(certain[hold - 1]),
+        "flagged_share": float(flags.mean()),
+    }
 
 
 def stage_baseline(ctx: FitContext) -> dict[str, Any]:

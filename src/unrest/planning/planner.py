@@ -19,9 +19,9 @@ time is one it was trained on (each a ``PlannerConfig`` option; docs/method.md):
 * step 2 resets to the span that a tenth of the training's certain chunks reach, not to H,
   when the data's certain parts are shorter than H (``reset_span``);
 * step 3's u_psi flags the states that training put in uncertain parts, not only the state
-  whose own u_t was high (``predictor.target``); with the paper's step flags the dummy token
-  is kept c steps after each, as training's parts last c steps past their last uncertain
-  step (``hold_uncertain``; 1 is Algorithm 1);
+  whose own u_t was high (``predictor.target``), and a flag keeps the dummy token for the
+  hold the fit calibrated on training episodes to cover 90% of their uncertain parts
+  (``hold_uncertain``; 1 is Algorithm 1);
 * the global-return one-hot reads the median of the data's global returns at the same
   timestep, not R_t counted down from the highest episode return, which sits in bins that
   hold one or two training episodes (``global_target``);
@@ -125,10 +125,11 @@ class BatchPlanner:
         predictor: UncertaintyPredictor | None = None,
         uncertain_policy: DecisionTransformer | None = None,
         global_targets: np.ndarray | None = None,
-        min_uncertain: int = 1,
+        default_hold: int = 1,
     ) -> None:
         """``global_targets`` [T, 21]: quantiles of the data's global returns per timestep (the
-        one-hot's ``quantile`` target); ``min_uncertain``: the run's c (``hold_uncertain=0``)."""
+        one-hot's ``quantile`` target); ``default_hold``: the dummy-token hold the fit
+        calibrated (``hold_uncertain=0``)."""
         if method == "unrest" and truncated is None:
             raise ValueError("an UNREST planner needs the truncated-return predictor")
         if method == "unrest" and config.guided and predictor is None:
@@ -160,7 +161,7 @@ class BatchPlanner:
             if config.reset_span == "data" and policy.spec.reset_span > 0
             else self.horizon
         )
-        self.hold = config.hold_uncertain or min_uncertain
+        self.hold = config.hold_uncertain or default_hold
         self._quantile_target: np.ndarray | None = None  # [T] the one-hot's target per timestep
         if global_targets is not None:
             levels = np.linspace(0.0, 1.0, global_targets.shape[1])
@@ -380,10 +381,15 @@ def load_batch_planner(
         )
     if policy.spec.use_global_return and global_targets is None:
         planner_cfg = replace(planner_cfg, global_target="countdown")  # a run from before it
+    # Runs from before the fit calibrated a hold: c for the paper's step flags (an uncertain
+    # part lasts c steps past its last uncertain step), 1 for flags of whole parts.
+    fallback = config.segmentation.min_uncertain if config.predictor.target == "step" else 1
+    default_hold = fallback
     if config.method == "unrest":
         truncated = load_return_model(run / "truncated", "truncated", dev)
         if planner_cfg.guided:
             predictor = load_predictor(run / "predictor")
+            default_hold = int(read_json(run / "predictor" / "done.json").get("hold", fallback))
         if (run / "policy" / "policy_uncertain.json").is_file():
             uncertain_policy = load_decision_model(run / "policy", "policy_uncertain", dev)
     return BatchPlanner(
@@ -398,9 +404,7 @@ def load_batch_planner(
         predictor=predictor,
         uncertain_policy=uncertain_policy,
         global_targets=global_targets,
-        # Flags of uncertain steps are held for c steps, as an uncertain part lasts c steps past
-        # its last uncertain step; flags of uncertain parts already cover the part.
-        min_uncertain=config.segmentation.min_uncertain if config.predictor.target == "step" else 1,
+        default_hold=default_hold,
     )
 
 

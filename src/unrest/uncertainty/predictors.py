@@ -267,3 +267,19 @@ def load_predictor(directory: Path) -> UncertaintyPredictor:
     if kind == "heuristic":
         return HeuristicPredictor(tuple(doc["dims"]), tuple(doc["thresholds"]), tuple(doc["below"]))
     raise CheckpointError(f"{directory / 'predictor.json'}: unknown predictor kind {kind!r}")
+
+
+def leave_one_out_flags(predictor: Any, states: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """[M] the flags of the predictor's own training states ``states`` [M, obs_dim], whose rows
+    in its data are ``index`` [M]: a kNN predictor leaves each state's own entry out of its
+    neighbours (else every labelled state votes for itself); other predictors are asked."""
+    if not isinstance(predictor, KNNPredictor):
+        return np.asarray(predictor.uncertain(states), bool)
+    flags = np.empty(len(states), bool)
+    for lo in range(0, len(states), 4096):
+        idx = predictor.index.query(states[lo : lo + 4096], predictor.k + 1)  # [B, k + 1]
+        keep = idx != index[lo : lo + 4096, None]
+        keep[keep.all(axis=1), -1] = False  # own entry not found (a duplicate): drop the farthest
+        u = np.where(keep, predictor.u[idx], 0.0).sum(axis=1) / predictor.k
+        flags[lo : lo + len(idx)] = u > predictor.eps
+    return flags

@@ -136,3 +136,24 @@ def typical_reset_span(span: np.ndarray, horizon: int, share: float = 0.1) -> in
     if lengths.size == 0:
         return 0
     return int(min(horizon, lengths[max(int(np.ceil(share * lengths.size)) - 1, 0)]))
+
+
+def hold_coverage(
+    flags: np.ndarray, in_part: np.ndarray, episode_id: np.ndarray, holds: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per hold h [len(holds)]: the share of training steps in uncertain parts that a planner
+    holding the dummy token h steps after each flag would cover, and the share of certain
+    steps it would cover too.
+
+    The hold is the segmentation's own rule applied to test-time flags: a step is covered iff
+    some flag lies at most h - 1 steps before it in its episode (``uncertain_parts``).
+    flags, in_part, episode_id: [N] over the flat steps of whole episodes.
+    """
+    starts = np.flatnonzero(np.diff(episode_id, prepend=episode_id[0] - 1))
+    episodes = np.split(np.arange(len(flags)), starts[1:])
+    parts, certain = np.empty(len(holds)), np.empty(len(holds))
+    for i, h in enumerate(holds):
+        covered = np.concatenate([uncertain_parts(flags[e], int(h)) for e in episodes])
+        parts[i] = covered[in_part].mean() if in_part.any() else 1.0
+        certain[i] = covered[~in_part].mean() if (~in_part).any() else 0.0
+    return parts, certain
