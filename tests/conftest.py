@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -11,8 +12,10 @@ import torch
 from unrest.config import FitConfig, GPTConfig, resolve_fit_config
 from unrest.data.episode import ActionSpec, Episode, EpisodeDataset
 
-# Tiny models run fastest on one thread, and a busy machine does not oversubscribe its cores.
+# Tiny models run fastest on one thread, and a busy machine does not oversubscribe its cores;
+# UNREST_THREADS keeps the CLI's and the trainer's thread policy (unrest.threads) there too.
 torch.set_num_threads(1)
+os.environ.setdefault("UNREST_THREADS", "1")
 
 TINY_GPT = GPTConfig(n_layer=1, n_head=2, n_embd=16, dropout=0.0)
 """A trunk small enough for every unit test (dropout off, so outputs are deterministic)."""

@@ -54,6 +54,29 @@ def _guard(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+THREADS_HELP = (
+    "torch threads of this command. 0: the policy, per model: 1 for small models (the tiny "
+    "preset: parameters x batch < 5e7) or on one core, else the cores this process gets "
+    "(affinity, cgroup quota) that other processes leave idle by the 1-minute load average, "
+    "at most 8; UNREST_THREADS, then OMP_NUM_THREADS, override the policy. -1: torch's "
+    "default (one per CPU)."
+)
+
+
+@app.callback()
+@_guard
+def _threads(
+    threads: Annotated[int, typer.Option("--threads", min=-1, help=THREADS_HELP)] = 0,
+) -> None:
+    """Set the thread policy before any command's work (a trainer refines it per model)."""
+    from unrest.threads import apply_thread_policy
+
+    try:
+        apply_thread_policy(requested=threads)
+    except ValueError as e:  # a bad UNREST_THREADS
+        raise ConfigError(str(e)) from None
+
+
 DataOpt = Annotated[
     Path,
     typer.Option(

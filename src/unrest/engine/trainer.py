@@ -33,6 +33,7 @@ from unrest.engine.checkpoint import (
     read_json,
     save_tensors,
 )
+from unrest.threads import apply_thread_policy, training_work
 
 LossFn = Callable[[np.random.Generator], torch.Tensor]
 """Draws a batch with the given generator and returns the scalar training loss."""
@@ -225,6 +226,7 @@ def train(
     ``stop_after`` ends the call early after that many steps (as an interruption would),
     leaving a resumable checkpoint; tests use it.
     """
+    apply_thread_policy(training_work(module, cfg.batch_size))
     device = next(module.parameters()).device
     total = derived_steps(cfg, n_samples)
     opt = make_optimizer(module, cfg)

@@ -18,9 +18,9 @@ from unrest.evaluation.evaluate import Attempts, Job, run_group
 
 
 def _run_batch(batch: list[Job], n_envs: int) -> list[dict[str, Any]]:
-    import torch
+    from unrest.threads import apply_thread_policy
 
-    torch.set_num_threads(1)  # one task per CPU, as the local workers
+    apply_thread_policy(requested=1)  # one task per CPU, as the local workers
     rows: list[dict[str, Any]] = []
     run_group(batch[0].setting, batch, n_envs, lambda job, row: rows.append(row))
     return rows

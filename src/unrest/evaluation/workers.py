@@ -28,9 +28,9 @@ from multiprocessing.connection import Connection, wait
 from typing import Any
 
 import gymnasium as gym
-import torch
 
 from unrest.evaluation.evaluate import Attempts, BatchPolicy, Job, Setting, run_group
+from unrest.threads import apply_thread_policy
 
 
 def _close(envs: Sequence[gym.Env]) -> None:
@@ -43,7 +43,7 @@ def _close(envs: Sequence[gym.Env]) -> None:
 def _worker_main(conn: Connection, n_envs: int) -> None:
     # One worker per core: more intra-op threads would only oversubscribe the cores, which
     # slows small models by an order of magnitude (measured: 0.26 s vs 3.2 s per step).
-    torch.set_num_threads(1)
+    apply_thread_policy(requested=1)
     setting: Setting | None = None
     built: tuple[list[gym.Env], BatchPolicy] | None = None
     current = [-1]

@@ -47,6 +47,7 @@ from unrest.evaluation.evaluate import (
 )
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import STAGES, fit, stage_config
+from unrest.threads import available_cores
 
 TOWN_ENV = "unrest/Town-v0"
 EXPERT = "Expert (autopilot)"
@@ -259,7 +260,7 @@ def run_benchmark(
     suite = scaled(SUITES[suite_name], scale)
     for entry in suite.entries:  # a bad --set fails here, before any work
         entry_config(suite, entry, seeds[0] if seeds else 0)
-    workers = workers or (os.cpu_count() or 1)
+    workers = workers or available_cores()
     out.mkdir(parents=True, exist_ok=True)
     record_suite(out, suite, seeds)
     env_kwargs = dict(suite.env_kwargs)

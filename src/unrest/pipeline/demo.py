@@ -12,7 +12,6 @@ routes; ``toy``, the toy junction of ``unrest/ToyDriving-v0``.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ from unrest.evaluation.evaluate import (
 from unrest.evaluation.plots import plot_uncertainty_episode
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit, load_npz
+from unrest.threads import available_cores
 
 METHODS: tuple[Method, ...] = ("unrest", "dt", "bc")
 
@@ -104,7 +104,7 @@ def run_demo(
         raise KeyError(f"unknown demo task {task!r}; tasks: {', '.join(TASKS)}")
     spec = TASKS[task]
     seeds = seeds or [2022, 2023, 2024]
-    workers = workers or (os.cpu_count() or 1)
+    workers = workers or available_cores()
     out.mkdir(parents=True, exist_ok=True)
     env_kwargs = dict(spec.env_kwargs)
     dataset = expert_dataset(
