@@ -19,7 +19,8 @@ import torch
 
 from common import parser, report, set_threads, synthetic_dataset, write_result
 from unrest.config import resolve_fit_config
-from unrest.pipeline.fit import STAGES, prepare_run, run_stage
+from unrest.pipeline.fit import prepare_run, run_stage
+from unrest.runs import STAGES
 
 
 def run(method: str, preset: str, steps: int, dataset: Any, root: Path) -> dict[str, Any]:

@@ -31,6 +31,7 @@ def child(transitions: int, label_steps: int, steps: int) -> dict[str, Any]:
     from common import synthetic_dataset
     from unrest.config import resolve_fit_config
     from unrest.data.windows import PackedDataset, history_index
+    from unrest.runs import STAGES
 
     real_label = fit_mod.label_uncertainty
 
@@ -67,7 +68,7 @@ def child(transitions: int, label_steps: int, steps: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="unrest-mem-") as root:
         ctx = fit_mod.prepare_run(cfg, dataset, Path(root) / "run", progress=False)
         record["after_prepare_mb"] = peak_rss_mb()
-        for stage in fit_mod.STAGES["unrest"]:
+        for stage in STAGES["unrest"]:
             t1 = time.perf_counter()
             fit_mod.run_stage(ctx, stage)
             record[f"after_{stage}_mb"] = peak_rss_mb()

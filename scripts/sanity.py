@@ -83,8 +83,8 @@ def evaluate_run(task: str, method: str, run: Path, seed: int, out: Path, episod
     # The published target R conditions DT; UNREST's one-hot takes its own default target.
     if spec["target"] is not None and method == "dt":
         overrides["target_return"] = spec["target"]
-    from unrest.pipeline.fit import RunDirError
-    from unrest.planning.planner import load_batch_planner
+    from unrest.planning import load_batch_planner
+    from unrest.runs import RunDirError
 
     try:
         load_batch_planner(run, **overrides)

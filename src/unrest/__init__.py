@@ -16,7 +16,7 @@ if TYPE_CHECKING:
 
 def load_planner(run_dir: str, device: str = "cpu", **overrides: Any) -> Planner:
     """Load the planner of a fitted run directory (UNREST, DT or BC alike)."""
-    from unrest.planning.planner import load_planner as _load_planner
+    from unrest.planning.load import load_planner as _load_planner
 
     return _load_planner(run_dir, device=device, **overrides)
 

@@ -34,7 +34,7 @@ CONFIG_EPILOG = "Configuration keys for --set KEY=VALUE and --config FILE:\n\n" 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from unrest.data.episode import DataError
     from unrest.engine.checkpoint import CheckpointError
-    from unrest.pipeline.fit import RunDirError
+    from unrest.runs import RunDirError
 
     return (ConfigError, DataError, CheckpointError, RunDirError, FileNotFoundError, KeyError)
 
@@ -165,7 +165,8 @@ def _fit_stages(
     quiet: bool,
 ) -> None:
     from unrest.data.io import load_dataset
-    from unrest.pipeline.fit import STAGES, prepare_run, run_stage
+    from unrest.pipeline.fit import prepare_run, run_stage
+    from unrest.runs import STAGES
 
     cfg = _resolve(method, preset, config, assignments, seed, device, steps)
     dataset = load_dataset(data)

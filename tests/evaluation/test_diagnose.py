@@ -14,7 +14,7 @@ from tests.pipeline.test_cli import TINY, invoke, toy_data, unrest_run  # noqa: 
 from unrest.data.io import load_dataset
 from unrest.data.windows import pack
 from unrest.evaluation.diagnose import condition_sensitivity, leave_one_out_flags
-from unrest.pipeline.fit import load_decision_model, load_npz
+from unrest.runs import load_decision_model, load_npz
 from unrest.uncertainty.predictors import KDTreePredictor
 
 

@@ -18,8 +18,9 @@ from unrest.data.episode import EpisodeDataset
 from unrest.data.io import save_dataset
 from unrest.engine.checkpoint import read_json
 from unrest.evaluation import report
-from unrest.pipeline.fit import fit, load_npz
-from unrest.planning.planner import load_planner
+from unrest.pipeline.fit import fit
+from unrest.planning import load_planner
+from unrest.runs import load_npz
 
 PNG = b"\x89PNG\r\n\x1a\n"
 LENGTHS = [30, 45, 20, 60, 38, 25]

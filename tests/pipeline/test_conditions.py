@@ -14,8 +14,9 @@ import torch
 from unrest.config import PRESETS, resolve_fit_config
 from unrest.data.windows import QUANTILE_LEVELS, pack, timestep_quantiles
 from unrest.pipeline.benchmark import ENTRIES
-from unrest.pipeline.fit import RunDirError, fit, load_decision_model, load_npz
-from unrest.planning.planner import load_batch_planner
+from unrest.pipeline.fit import fit
+from unrest.planning import load_batch_planner
+from unrest.runs import RunDirError, load_decision_model, load_npz
 from unrest.uncertainty.segment import span_statistics, typical_reset_span
 
 

@@ -12,7 +12,8 @@ from unrest.config import FitConfig, resolve_fit_config
 from unrest.data.episode import EpisodeDataset
 from unrest.evaluation.evaluate import evaluate, run_policy
 from unrest.pipeline.collect import expert_dataset
-from unrest.pipeline.fit import fit, load_npz
+from unrest.pipeline.fit import fit
+from unrest.runs import load_npz
 
 
 def tiny(*settings: str, steps: int = 400) -> FitConfig:

@@ -10,8 +10,9 @@ import pytest
 
 from unrest.config import resolve_fit_config
 from unrest.data.episode import ActionSpec, Episode, EpisodeDataset
-from unrest.pipeline.fit import fit, load_npz
-from unrest.planning.planner import load_batch_planner
+from unrest.pipeline.fit import fit
+from unrest.planning import load_batch_planner
+from unrest.runs import load_npz
 
 
 def dataset(reward_scale: float, constant_rewards: bool, seed: int = 0) -> EpisodeDataset:

@@ -28,24 +28,26 @@ from typing import Any
 import numpy as np
 import torch
 
-from unrest.config import FitConfig, from_dict
+from unrest.config import FitConfig
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, gather, pack, timestep_quantiles, window_index
-from unrest.engine.checkpoint import read_json
 from unrest.engine.trainer import inference, resolve_device
 from unrest.evaluation.evaluate import make_envs, rollout
 from unrest.models.decision import DecisionTransformer
-from unrest.pipeline.fit import (
+from unrest.planning import load_batch_planner
+from unrest.runs import (
     RunDirError,
     global_condition,
+    is_finished,
     load_decision_model,
     load_return_model,
     read_data_document,
-    segment_dataset,
+    run_config,
+    run_eps,
 )
-from unrest.planning.planner import load_batch_planner
 from unrest.uncertainty.estimate import label_uncertainty
 from unrest.uncertainty.predictors import KDTreePredictor, load_predictor
+from unrest.uncertainty.segment import segment_dataset
 
 RARE_BIN = 0.01  # a one-hot bin holding less than this share of training steps is "rare"
 TIMESTEP_BINS = 40
@@ -61,8 +63,8 @@ def relabel(run: Path, config: FitConfig, packed: PackedDataset) -> dict[str, np
     ).u
     labelled = packed.timestep > 0
     u = np.where(labelled, raw, 0.0)
-    eps = float(read_json(run / "uncertainty" / "done.json")["eps"])
-    return {"u_raw": raw, "u": u, **segment_dataset(packed, u, eps, config)}
+    eps = run_eps(run)
+    return {"u_raw": raw, "u": u, **segment_dataset(packed, u, eps, config.segmentation)}
 
 
 def _per_span_quantiles(span: np.ndarray, values: np.ndarray, q: float, horizon: int) -> np.ndarray:
@@ -202,7 +204,7 @@ def rollout_conditions(
     finally:
         for env in envs:
             env.close()
-    config = from_dict(FitConfig, read_json(run / "run.json")["config"])
+    config = run_config(run)
     spec = planner.policy.spec
     fed, realised, dummy, spans, t_all = [], [], [], [], []
     for ep_steps in steps.values():
@@ -256,7 +258,7 @@ def diagnose(
     windows: int = 2000,
 ) -> dict[str, Any]:
     run = Path(run)
-    config = from_dict(FitConfig, read_json(run / "run.json")["config"])
+    config = run_config(run)
     data_doc, norm, _ = read_data_document(run)
     packed = pack(dataset, norm)
     policy = load_decision_model(run / "policy", "policy", torch.device("cpu"))
@@ -271,7 +273,7 @@ def diagnose(
     if config.method == "unrest":
         labels = relabel(run, config, packed)
         spans, returns = labels["span"].astype(np.int64), labels["truncated_return"]
-        eps = float(read_json(run / "uncertainty" / "done.json")["eps"])
+        eps = run_eps(run)
         first = packed.timestep == 0
         report["labels"] = {
             "eps": eps,
@@ -290,7 +292,7 @@ def diagnose(
                 str(q): float(np.quantile(labels["u"][~first], q)) for q in (0.5, 0.9, 0.95, 0.99)
             },
         }
-        if config.planner.guided and (run / "predictor" / "done.json").is_file():
+        if config.planner.guided and is_finished(run, "predictor"):
             flags = leave_one_out_flags(load_predictor(run / "predictor"), packed.states, own)
             labelled_uncertain = labels["uncertain_step"].astype(bool)
             report["flagging"] = {

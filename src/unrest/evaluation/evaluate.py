@@ -23,8 +23,12 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import unrest.envs
+from unrest.baselines import BASELINE_CONFIGS, load_baseline_policy
+from unrest.baselines.common import BaselinePolicy
 from unrest.engine.checkpoint import atomic_write_json
-from unrest.planning.planner import load_policy
+from unrest.engine.trainer import resolve_device
+from unrest.planning import BatchPlanner, load_batch_planner
+from unrest.runs import read_data_document, require_finished, run_config
 
 
 class BatchPolicy(Protocol):
@@ -59,6 +63,22 @@ class ExpertBatch:
         return np.stack(
             [np.asarray(e.act(o)) for e, o in zip(self.experts, observations, strict=True)]
         )
+
+
+def load_policy(
+    run_dir: str | Path, n_envs: int = 1, device: str = "cpu", **overrides: Any
+) -> BatchPlanner | BaselinePolicy:
+    """The batched policy of any fitted run: the planner of UNREST, DT and BC runs, the
+    policy of a baseline (MARWIL, IQL, CQL) run; ``overrides`` apply to planners only."""
+    run = Path(run_dir)
+    method = run_config(run).method
+    if method not in BASELINE_CONFIGS:
+        return load_batch_planner(run, n_envs, device, **overrides)
+    require_finished(run, ("baseline",))
+    _, norm, spec = read_data_document(run)
+    return load_baseline_policy(
+        method, run / "baseline", norm, spec, n_envs, resolve_device(device)
+    )
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,14 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 
+from unrest.runs import (
+    is_finished,
+    load_labels,
+    load_return_model,
+    read_data_document,
+    run_config,
+    run_eps,
+)
 from unrest.uncertainty.segment import spans_from_parts, uncertain_parts
 
 log = logging.getLogger("unrest")
@@ -62,19 +70,7 @@ def _save(fig: Any, path: Path) -> Path:
 
 def _labels_of(run_dir: Path) -> tuple[dict[str, np.ndarray], float]:
     """A fitted run's ``uncertainty/labels.npz`` arrays and its threshold eps."""
-    from unrest.engine.checkpoint import read_json
-    from unrest.pipeline.fit import load_npz
-
-    labels = load_npz(Path(run_dir) / "uncertainty" / "labels.npz")
-    eps = float(read_json(Path(run_dir) / "uncertainty" / "done.json")["eps"])
-    return labels, eps
-
-
-def _run_config(run_dir: Path) -> Any:
-    from unrest.config import FitConfig, from_dict
-    from unrest.engine.checkpoint import read_json
-
-    return from_dict(FitConfig, read_json(Path(run_dir) / "run.json")["config"])
+    return load_labels(run_dir), run_eps(run_dir)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -468,7 +464,7 @@ def plot_uncertainty_rollouts(
     ``env(render_mode="rgb_array", **env_kwargs)``. Files are ``out_dir/{prefix}_seed{S}.png``;
     each result of :func:`plot_rollout` gains its ``path``.
     """
-    from unrest.planning.planner import load_planner
+    from unrest.planning import load_planner
 
     planner = load_planner(run_dir, device=device)
     try:
@@ -526,10 +522,9 @@ def return_predictions(
     from unrest.data.windows import WindowIndex, gather, history_index, pack
     from unrest.engine.trainer import inference, resolve_device
     from unrest.models.return_model import mixture_moments
-    from unrest.pipeline.fit import load_return_model, read_data_document
 
     run_dir = Path(run_dir)
-    config = _run_config(run_dir)
+    config = run_config(run_dir)
     _, norm, _ = read_data_document(run_dir)
     packed = pack(dataset, norm)
     targets = packed.returns(config.returns.discount)
@@ -854,7 +849,7 @@ def segment_lengths_figure(run_dir: Path, path: Path) -> list[dict[str, Any]]:
     """:func:`plot_segment_lengths` for a run: its own eps added to the quantile grid, its c
     among the c values (with c / 2 and 2 c); certain parts are whole runs, its H marked."""
     labels, eps = _labels_of(run_dir)
-    seg = _run_config(run_dir).segmentation
+    seg = run_config(run_dir).segmentation
     c = int(seg.min_uncertain)
     c_values = sorted({max(1, c // 2), c, 2 * c})
     u = labels["u"]
@@ -1025,9 +1020,8 @@ def find_dataset(run_dir: Path, directory: Path, cache: dict[Path, Any] | None =
     ``data.json`` (a fitted run stores the dataset's name, not its path).
     """
     from unrest.data.io import load_dataset
-    from unrest.engine.checkpoint import read_json
 
-    doc = read_json(run_dir / "data.json")
+    doc, _, _ = read_data_document(run_dir)
     cache = {} if cache is None else cache
     for candidate in _dataset_candidates(directory, run_dir):
         try:
@@ -1051,9 +1045,8 @@ def find_dataset(run_dir: Path, directory: Path, cache: dict[Path, Any] | None =
 def infer_env_id(run_dir: Path) -> str | None:
     """The registered env whose id the run's dataset is named after (``unrest_Town-v0``)."""
     import unrest.envs
-    from unrest.engine.checkpoint import read_json
 
-    name = str(read_json(Path(run_dir) / "data.json").get("name", ""))
+    name = str(read_data_document(run_dir)[0].get("name", ""))
     for env_id in unrest.envs.env_ids():
         if name in (env_id, env_id.replace("/", "_")):
             return env_id
@@ -1155,7 +1148,7 @@ def build_report(
         slug = _slug(directory, run_dir)
         name = slug.rstrip("_") or run_dir.name
         try:
-            method = _run_config(run_dir).method
+            method = run_config(run_dir).method
         except Exception as e:
             notes.append(f"{name}: skipped, cannot read run.json: {e}")
             continue
@@ -1171,7 +1164,7 @@ def build_report(
         if method != "unrest":
             notes.append(f"{name}: a {method} run, no uncertainty figures")
             continue
-        if not (run_dir / "uncertainty" / "done.json").is_file():
+        if not is_finished(run_dir, "uncertainty"):
             notes.append(f"{name}: uncertainty stage unfinished, no uncertainty figures")
             continue
         labels, eps = _labels_of(run_dir)

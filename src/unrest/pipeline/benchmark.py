@@ -46,7 +46,8 @@ from unrest.evaluation.evaluate import (
     run_policy,
 )
 from unrest.pipeline.collect import expert_dataset
-from unrest.pipeline.fit import STAGES, fit, stage_config
+from unrest.pipeline.fit import fit
+from unrest.runs import STAGES, is_finished, stage_config
 
 TOWN_ENV = "unrest/Town-v0"
 EXPERT = "Expert (autopilot)"
@@ -236,7 +237,7 @@ def reuse_stages(base_run: Path, run: Path, base: FitConfig, config: FitConfig) 
     """Copy the base run's finished stages whose configuration this run shares."""
     for stage in STAGES[config.method]:
         src = base_run / stage
-        if (run / stage).exists() or not (src / "done.json").is_file():
+        if (run / stage).exists() or not is_finished(base_run, stage):
             continue
         # A stage's configuration covers the stages it depends on, so equality is enough.
         if stage_config(base, stage) == stage_config(config, stage):

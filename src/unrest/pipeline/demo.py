@@ -33,7 +33,8 @@ from unrest.evaluation.evaluate import (
 )
 from unrest.evaluation.plots import plot_uncertainty_episode
 from unrest.pipeline.collect import expert_dataset
-from unrest.pipeline.fit import fit, load_npz
+from unrest.pipeline.fit import fit
+from unrest.runs import load_labels
 
 METHODS: tuple[Method, ...] = ("unrest", "dt", "bc")
 
@@ -149,7 +150,7 @@ def run_demo(
             + "\n"
         ).encode(),
     )
-    labels = load_npz(out / "runs" / "unrest" / "uncertainty" / "labels.npz")
+    labels = load_labels(out / "runs" / "unrest")
     revealed = np.concatenate(
         [ep.infos.get("revealed", np.zeros(len(ep), bool)) for ep in dataset.episodes]
     )

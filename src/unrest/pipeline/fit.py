@@ -13,7 +13,6 @@ directory made with a different configuration, rather than mixing two runs.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
@@ -25,17 +24,10 @@ import numpy as np
 import torch
 
 from unrest.baselines import fit_baseline
-from unrest.config import FitConfig, PolicyConfig, to_dict
-from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
+from unrest.config import FitConfig, to_dict
+from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, pack, timestep_quantiles
-from unrest.engine.checkpoint import (
-    atomic_write_bytes,
-    atomic_write_json,
-    load_model_document,
-    load_weights,
-    read_json,
-    save_model,
-)
+from unrest.engine.checkpoint import save_model
 from unrest.engine.trainer import clear_checkpoints, resolve_device, train
 from unrest.models.decision import Condition, DecisionSpec, DecisionTransformer
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
@@ -46,33 +38,32 @@ from unrest.pipeline.batches import (
     truncated_targets,
     window_tensors,
 )
+from unrest.runs import (
+    GLOBAL_TARGETS,
+    STAGES,
+    RunDirError,
+    begin_stage,
+    data_document,
+    finish_stage,
+    global_condition,
+    is_finished,
+    load_labels,
+    load_return_model,
+    run_eps,
+    save_npz,
+    stage_summary,
+    write_data_document,
+    write_run_document,
+)
 from unrest.uncertainty.estimate import label_uncertainty, resolve_threshold
 from unrest.uncertainty.predictors import (
     HeuristicPredictor,
     KDTreePredictor,
     NetworkPredictor,
 )
-from unrest.uncertainty.segment import (
-    fixed_horizon_episode,
-    segment_episode,
-    span_statistics,
-    typical_reset_span,
-)
+from unrest.uncertainty.segment import segment_dataset, span_statistics, typical_reset_span
 
 log = logging.getLogger("unrest")
-
-STAGES: dict[str, tuple[str, ...]] = {
-    "unrest": ("returns", "uncertainty", "policy", "truncated", "predictor"),
-    "dt": ("policy",),
-    "bc": ("policy",),
-    "marwil": ("baseline",),
-    "iql": ("baseline",),
-    "cql": ("baseline",),
-}
-
-
-class RunDirError(RuntimeError):
-    """The run directory belongs to another configuration or lacks a finished stage."""
 
 
 @dataclass
@@ -89,26 +80,6 @@ class FitContext:
 
 
 # ---------------------------------------------------------------------------------------------
-# Data-level facts every stage and the planner share
-
-
-def data_document(
-    dataset: EpisodeDataset, norm: NormStats, packed: PackedDataset
-) -> dict[str, Any]:
-    global_returns = packed.returns(1.0)
-    episode_returns = np.array([ep.total_reward for ep in dataset.episodes])
-    return {
-        "name": dataset.name,
-        "obs_dim": dataset.obs_dim,
-        "action_spec": dataset.action_spec.to_json(),
-        "norm": norm.to_json(),
-        "n_episodes": dataset.n_episodes,
-        "n_transitions": len(dataset),
-        "global_return_low": float(global_returns.min()),
-        "global_return_high": float(global_returns.max()),
-        "max_episode_return": float(episode_returns.max()),
-        "mean_episode_return": float(episode_returns.mean()),
-    }
 
 
 def model_extra(ctx: FitContext) -> dict[str, Any]:
@@ -118,55 +89,6 @@ def model_extra(ctx: FitContext) -> dict[str, Any]:
         "action_spec": ctx.dataset.action_spec.to_json(),
         "config": to_dict(ctx.config),
     }
-
-
-def read_data_document(run_dir: Path) -> tuple[dict[str, Any], NormStats, ActionSpec]:
-    doc = read_json(run_dir / "data.json")
-    return doc, NormStats.from_json(doc["norm"]), ActionSpec.from_json(doc["action_spec"])
-
-
-# ---------------------------------------------------------------------------------------------
-# Stage bookkeeping
-
-
-def stage_config(config: FitConfig, stage: str) -> dict[str, Any]:
-    """The part of the configuration a stage's result depends on."""
-    full = to_dict(config)
-    common = {"method": config.method, "seed": config.seed}
-    parts: list[str] = {
-        "returns": ["returns"],
-        "uncertainty": ["returns", "segmentation"],
-        "policy": ["returns", "segmentation", "policy"]
-        if config.method == "unrest"
-        else ["policy"],
-        "truncated": ["truncated", "segmentation"]
-        if config.truncated.targets == "windows"
-        else ["returns", "truncated", "segmentation"],
-        "predictor": ["returns", "segmentation", "predictor"],
-        "baseline": [str(config.method)],
-    }[stage]
-    return {**common, **{p: full[p] for p in parts}}
-
-
-def _begin_stage(ctx: FitContext, stage: str) -> bool:
-    """True when the stage must run; refuses a directory made with another configuration."""
-    directory = ctx.stage_dir(stage)
-    wanted = stage_config(ctx.config, stage)
-    config_path = directory / "config.json"
-    if config_path.is_file():
-        found = read_json(config_path)
-        if found != json.loads(json.dumps(wanted)):
-            raise RunDirError(
-                f"{directory} was made with a different configuration; use a new --out "
-                "directory or delete this stage to refit it"
-            )
-    else:
-        atomic_write_json(config_path, wanted)
-    return not (directory / "done.json").is_file()
-
-
-def _finish_stage(ctx: FitContext, stage: str, summary: dict[str, Any]) -> None:
-    atomic_write_json(ctx.stage_dir(stage) / "done.json", summary)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,21 +111,6 @@ def return_specs(ctx: FitContext) -> tuple[ReturnModelSpec, ReturnModelSpec]:
         target_std=float(max(targets.std(), 1e-6)),
     )
     return base, replace(base, read_at="state")
-
-
-def spec_from_json(cls: type, d: dict[str, Any]) -> Any:
-    from unrest.config import GPTConfig, from_dict
-
-    fields = dict(d)
-    fields["gpt"] = from_dict(GPTConfig, fields["gpt"])
-    return cls(**fields)
-
-
-def load_return_model(directory: Path, name: str, device: torch.device) -> ReturnTransformer:
-    doc = load_model_document(directory, name)
-    model = ReturnTransformer(spec_from_json(ReturnModelSpec, doc["spec"])).to(device)
-    load_weights(directory, name, model, device)
-    return model
 
 
 def bootstrap_masks(n_members: int, n_windows: int, prob: float, seed: int) -> np.ndarray:
@@ -283,7 +190,7 @@ def stage_uncertainty(ctx: FitContext) -> dict[str, Any]:
     labelled = ctx.packed.timestep > 0
     u = np.where(labelled, labels.u, 0.0)
     eps = resolve_threshold(u[labelled] if labelled.any() else u, seg.eps, seg.eps_quantile)
-    segmentation = segment_dataset(ctx.packed, u, eps, ctx.config)
+    segmentation = segment_dataset(ctx.packed, u, eps, seg)
     arrays = {
         "u": u,
         "labelled": labelled,
@@ -312,41 +219,6 @@ def stage_uncertainty(ctx: FitContext) -> dict[str, Any]:
         )
         log.warning("stage uncertainty: %s", summary["warning"])
     return summary
-
-
-def segment_dataset(
-    packed: PackedDataset, u: np.ndarray, eps: float, config: FitConfig
-) -> dict[str, np.ndarray]:
-    seg = config.segmentation
-    parts: dict[str, list[np.ndarray]] = {
-        "uncertain_step": [],
-        "in_uncertain_part": [],
-        "span": [],
-        "truncated_return": [],
-    }
-    for u_ep, r_ep in zip(packed.per_episode(u), packed.per_episode(packed.rewards), strict=True):
-        if seg.mode == "fixed":
-            s = fixed_horizon_episode(r_ep, seg.horizon)
-        else:
-            s = segment_episode(u_ep, r_ep, eps, seg.min_uncertain, seg.horizon)
-        for key in parts:
-            parts[key].append(getattr(s, key))
-    return {k: np.concatenate(v) for k, v in parts.items()}
-
-
-def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    import io
-
-    buffer = io.BytesIO()
-    np.savez(buffer, allow_pickle=False, **arrays)
-    atomic_write_bytes(path, buffer.getvalue())
-
-
-def load_npz(path: Path) -> dict[str, np.ndarray]:
-    if not path.is_file():
-        raise RunDirError(f"missing file: {path}")
-    with np.load(path, allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -388,20 +260,13 @@ def decision_spec(ctx: FitContext, condition: Condition, labels: StepLabels) -> 
     )
 
 
-def global_condition(packed: PackedDataset, policy: PolicyConfig) -> np.ndarray:
-    """[N] the global return UNREST's one-hot encodes, by ``policy.global_return``."""
-    if policy.global_return == "window":
-        return packed.window_returns(policy.global_return_window)
-    return packed.returns(1.0)
-
-
 def step_labels(ctx: FitContext) -> StepLabels:
     global_return = ctx.packed.returns(1.0)
     discounted = ctx.packed.returns(ctx.config.returns.discount)
     p = ctx.config.policy
     if ctx.config.method != "unrest":
         return StepLabels(discounted, global_return, global_return)
-    labels = load_npz(ctx.stage_dir("uncertainty") / "labels.npz")
+    labels = load_labels(ctx.run_dir)
     weight = None
     if p.uncertain_weighting == "advantage":
         # Advantage-reweighted BC in uncertain parts (paper Tables 8-9): A_t = R_t - E[R_t|s_t]
@@ -477,9 +342,6 @@ def train_decision_model(
     return {"steps": result.steps, "final_loss": result.final_loss, "seconds": result.seconds}
 
 
-GLOBAL_TARGETS = "global_targets.npz"
-
-
 def stage_policy(ctx: FitContext) -> dict[str, Any]:
     labels = step_labels(ctx)
     spec = decision_spec(ctx, policy_condition(ctx.config.method), labels)
@@ -490,18 +352,11 @@ def stage_policy(ctx: FitContext) -> dict[str, Any]:
     summary = {"policy": train_decision_model(ctx, spec, labels, "policy")}
     if ctx.config.method == "unrest" and ctx.config.policy.uncertain_policy == "separate_bc":
         bc_spec = replace(spec, condition="none", use_global_return=False)
-        in_uncertain = load_npz(ctx.stage_dir("uncertainty") / "labels.npz")["in_uncertain_part"]
+        in_uncertain = load_labels(ctx.run_dir)["in_uncertain_part"]
         summary["policy_uncertain"] = train_decision_model(
             ctx, bc_spec, labels, "policy_uncertain", step_filter=in_uncertain
         )
     return summary
-
-
-def load_decision_model(directory: Path, name: str, device: torch.device) -> DecisionTransformer:
-    doc = load_model_document(directory, name)
-    model = DecisionTransformer(spec_from_json(DecisionSpec, doc["spec"])).to(device)
-    load_weights(directory, name, model, device)
-    return model
 
 
 # ---------------------------------------------------------------------------------------------
@@ -520,7 +375,7 @@ def stage_truncated(ctx: FitContext) -> dict[str, Any]:
     packed = ctx.packed
     segments = cfg.targets == "segments"
     if segments:
-        labels = load_npz(ctx.stage_dir("uncertainty") / "labels.npz")
+        labels = load_labels(ctx.run_dir)
         span_labels = labels["span"].astype(np.int64)
         return_labels = labels["truncated_return"].astype(np.float32)
         if not (span_labels > 0).any():
@@ -590,8 +445,8 @@ def stage_truncated(ctx: FitContext) -> dict[str, Any]:
 def stage_predictor(ctx: FitContext) -> dict[str, Any]:
     cfg = ctx.config.predictor
     directory = ctx.stage_dir("predictor")
-    labels = load_npz(ctx.stage_dir("uncertainty") / "labels.npz")
-    eps = float(read_json(ctx.stage_dir("uncertainty") / "done.json")["eps"])
+    labels = load_labels(ctx.run_dir)
+    eps = run_eps(ctx.run_dir)
     states = ctx.packed.states
     predictor: KDTreePredictor | NetworkPredictor | HeuristicPredictor
     if cfg.kind == "kdtree":
@@ -646,24 +501,10 @@ def prepare_run(
     config: FitConfig, dataset: EpisodeDataset, run_dir: Path, progress: bool = True
 ) -> FitContext:
     """Write (or check) ``run.json`` and ``data.json``, and pack the data for the stages."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    run_path = run_dir / "run.json"
-    wanted = {"config": to_dict(config), "dataset": dataset.name}
-    if run_path.is_file():
-        found = read_json(run_path)
-        if found.get("config", {}).get("method") != config.method:
-            raise RunDirError(
-                f"{run_dir} holds a {found['config']['method']!r} run, not "
-                f"{config.method!r}; use a new --out directory"
-            )
-    atomic_write_json(run_path, json.loads(json.dumps(wanted)))
+    write_run_document(run_dir, config, dataset.name)
     norm = dataset.norm_stats()
     packed = pack(dataset, norm)
-    data_path = run_dir / "data.json"
-    doc = data_document(dataset, norm, packed)
-    if data_path.is_file() and read_json(data_path)["norm"] != json.loads(json.dumps(doc["norm"])):
-        raise RunDirError(f"{run_dir} was fitted on other data; use a new --out directory")
-    atomic_write_json(data_path, doc)
+    write_data_document(run_dir, data_document(dataset, norm, packed))
     return FitContext(
         config=config,
         run_dir=run_dir,
@@ -677,13 +518,13 @@ def prepare_run(
 def run_stage(ctx: FitContext, stage: str) -> dict[str, Any]:
     """Run one stage unless finished; returns its ``done.json`` summary."""
     for earlier in STAGES[ctx.config.method][: STAGES[ctx.config.method].index(stage)]:
-        if not (ctx.stage_dir(earlier) / "done.json").is_file():
+        if not is_finished(ctx.run_dir, earlier):
             raise RunDirError(f"stage {stage!r} needs stage {earlier!r} to be finished first")
-    if _begin_stage(ctx, stage):
+    if begin_stage(ctx.run_dir, ctx.config, stage):
         log.info("stage %s: running", stage)
         summary = _STAGE_FUNCS[stage](ctx)
-        _finish_stage(ctx, stage, summary)
-    return dict(read_json(ctx.stage_dir(stage) / "done.json"))
+        finish_stage(ctx.run_dir, stage, summary)
+    return stage_summary(ctx.run_dir, stage)
 
 
 def fit(

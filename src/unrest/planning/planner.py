@@ -29,32 +29,19 @@ time is one it was trained on (each a ``PlannerConfig`` option; docs/method.md):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
-from unrest.baselines import BASELINE_CONFIGS, load_baseline_policy
-from unrest.baselines.common import BaselinePolicy
-from unrest.config import FitConfig, PlannerConfig, from_dict, merge
+from unrest.config import PlannerConfig
 from unrest.data.episode import ActionSpec, NormStats
 from unrest.data.windows import unscale_actions
-from unrest.engine.checkpoint import read_json
-from unrest.engine.trainer import inference, resolve_device
+from unrest.engine.trainer import inference
 from unrest.models.decision import DecisionTransformer
 from unrest.models.return_model import ReturnTransformer
-from unrest.pipeline.fit import (
-    GLOBAL_TARGETS,
-    STAGES,
-    RunDirError,
-    load_decision_model,
-    load_npz,
-    load_return_model,
-    read_data_document,
-)
-from unrest.uncertainty.predictors import UncertaintyPredictor, load_predictor
+from unrest.uncertainty.predictors import UncertaintyPredictor
 
 
 def normal_quantile(p: float) -> float:
@@ -345,77 +332,3 @@ class Planner:
         return {
             k: (v[0].item() if hasattr(v[0], "item") else v[0]) for k, v in self.batch.info.items()
         }
-
-
-def load_batch_planner(
-    run_dir: str | Path, n_envs: int = 1, device: str = "cpu", **overrides: Any
-) -> BatchPlanner:
-    """A planner for ``n_envs`` environments from a fitted run; ``overrides`` are
-    ``PlannerConfig`` fields (e.g. ``guided=False``, ``eta=0.9``, ``target_return=5.0``)."""
-    run = Path(run_dir)
-    run_doc = read_json(run / "run.json")
-    config = from_dict(FitConfig, run_doc["config"])
-    planner_cfg = merge(config.planner, overrides) if overrides else config.planner
-    for stage in STAGES[config.method]:
-        if not (run / stage / "done.json").is_file():
-            raise RunDirError(f"{run} is not fully fitted: stage {stage!r} is unfinished")
-    data_doc, norm, spec = read_data_document(run)
-    dev = resolve_device(device)
-    policy = load_decision_model(run / "policy", "policy", dev)
-    if config.method == "unrest" and planner_cfg.guided and not policy.spec.dummy_trained:
-        raise RunDirError(
-            f"{run}: its policy was trained without dummy tokens (fixed-horizon segmentation, or "
-            "no step segmented uncertain), so guided planning would feed it an embedding it "
-            "never learned; evaluate it with --set guided=false"
-        )
-    truncated = predictor = uncertain_policy = None
-    table_path = run / "policy" / GLOBAL_TARGETS
-    global_targets = load_npz(table_path)["quantiles"] if table_path.is_file() else None
-    if config.policy.global_return == "window" and planner_cfg.global_target == "countdown":
-        raise ValueError(
-            "global_target='countdown' counts an episode return down; this run's one-hot encodes "
-            "window returns (policy.global_return=window): use global_target='quantile'"
-        )
-    if policy.spec.use_global_return and global_targets is None:
-        planner_cfg = replace(planner_cfg, global_target="countdown")  # a run from before it
-    if config.method == "unrest":
-        truncated = load_return_model(run / "truncated", "truncated", dev)
-        if planner_cfg.guided:
-            predictor = load_predictor(run / "predictor")
-        if (run / "policy" / "policy_uncertain.json").is_file():
-            uncertain_policy = load_decision_model(run / "policy", "policy_uncertain", dev)
-    return BatchPlanner(
-        config.method,
-        policy,
-        norm,
-        spec,
-        planner_cfg,
-        default_target=float(data_doc["max_episode_return"]),
-        n_envs=n_envs,
-        truncated=truncated,
-        predictor=predictor,
-        uncertain_policy=uncertain_policy,
-        global_targets=global_targets,
-        min_uncertain=config.segmentation.min_uncertain,
-    )
-
-
-def load_policy(
-    run_dir: str | Path, n_envs: int = 1, device: str = "cpu", **overrides: Any
-) -> BatchPlanner | BaselinePolicy:
-    """The batched policy of any fitted run: the planner of UNREST, DT and BC runs, the
-    policy of a baseline (MARWIL, IQL, CQL) run; ``overrides`` apply to planners only."""
-    run = Path(run_dir)
-    method = read_json(run / "run.json")["config"]["method"]
-    if method not in BASELINE_CONFIGS:
-        return load_batch_planner(run, n_envs, device, **overrides)
-    if not (run / "baseline" / "done.json").is_file():
-        raise RunDirError(f"{run} is not fully fitted: stage 'baseline' is unfinished")
-    _, norm, spec = read_data_document(run)
-    return load_baseline_policy(
-        method, run / "baseline", norm, spec, n_envs, resolve_device(device)
-    )
-
-
-def load_planner(run_dir: str | Path, device: str = "cpu", **overrides: Any) -> Planner:
-    return Planner(load_batch_planner(run_dir, 1, device, **overrides))

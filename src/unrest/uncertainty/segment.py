@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from unrest.data.windows import truncated_returns
+from unrest.config import SegmentationConfig
+from unrest.data.windows import PackedDataset, truncated_returns
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,6 +91,26 @@ def fixed_horizon_episode(rewards: np.ndarray, horizon: int) -> Segmentation:
     none = np.zeros(t, dtype=bool)
     span = spans_from_parts(none, horizon)
     return Segmentation(none, none, span, truncated_returns(rewards, span))
+
+
+def segment_dataset(
+    packed: PackedDataset, u: np.ndarray, eps: float, seg: SegmentationConfig
+) -> dict[str, np.ndarray]:
+    """Segment every episode of ``packed`` given u_t [N]: the labels of each step, [N] each."""
+    parts: dict[str, list[np.ndarray]] = {
+        "uncertain_step": [],
+        "in_uncertain_part": [],
+        "span": [],
+        "truncated_return": [],
+    }
+    for u_ep, r_ep in zip(packed.per_episode(u), packed.per_episode(packed.rewards), strict=True):
+        if seg.mode == "fixed":
+            s = fixed_horizon_episode(r_ep, seg.horizon)
+        else:
+            s = segment_episode(u_ep, r_ep, eps, seg.min_uncertain, seg.horizon)
+        for key in parts:
+            parts[key].append(getattr(s, key))
+    return {k: np.concatenate(v) for k, v in parts.items()}
 
 
 def span_statistics(

@@ -1,0 +1,78 @@
+"""A planner from a fitted run directory (UNREST, DT or BC), read through ``unrest.runs``."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from unrest.config import merge
+from unrest.engine.trainer import resolve_device
+from unrest.planning.planner import BatchPlanner, Planner
+from unrest.runs import (
+    GLOBAL_TARGETS,
+    STAGES,
+    RunDirError,
+    load_decision_model,
+    load_npz,
+    load_return_model,
+    read_data_document,
+    require_finished,
+    run_config,
+)
+from unrest.uncertainty.predictors import load_predictor
+
+
+def load_batch_planner(
+    run_dir: str | Path, n_envs: int = 1, device: str = "cpu", **overrides: Any
+) -> BatchPlanner:
+    """A planner for ``n_envs`` environments from a fitted run; ``overrides`` are
+    ``PlannerConfig`` fields (e.g. ``guided=False``, ``eta=0.9``, ``target_return=5.0``)."""
+    run = Path(run_dir)
+    config = run_config(run)
+    planner_cfg = merge(config.planner, overrides) if overrides else config.planner
+    require_finished(run, STAGES[config.method])
+    data_doc, norm, spec = read_data_document(run)
+    dev = resolve_device(device)
+    policy = load_decision_model(run / "policy", "policy", dev)
+    if config.method == "unrest" and planner_cfg.guided and not policy.spec.dummy_trained:
+        raise RunDirError(
+            f"{run}: its policy was trained without dummy tokens (fixed-horizon segmentation, or "
+            "no step segmented uncertain), so guided planning would feed it an embedding it "
+            "never learned; evaluate it with --set guided=false"
+        )
+    truncated = predictor = uncertain_policy = None
+    table_path = run / "policy" / GLOBAL_TARGETS
+    global_targets = load_npz(table_path)["quantiles"] if table_path.is_file() else None
+    if config.policy.global_return == "window" and planner_cfg.global_target == "countdown":
+        raise ValueError(
+            "global_target='countdown' counts an episode return down; this run's one-hot encodes "
+            "window returns (policy.global_return=window): use global_target='quantile'"
+        )
+    if policy.spec.use_global_return and global_targets is None:
+        planner_cfg = replace(planner_cfg, global_target="countdown")  # a run from before it
+    if config.method == "unrest":
+        truncated = load_return_model(run / "truncated", "truncated", dev)
+        if planner_cfg.guided:
+            predictor = load_predictor(run / "predictor")
+        if (run / "policy" / "policy_uncertain.json").is_file():
+            uncertain_policy = load_decision_model(run / "policy", "policy_uncertain", dev)
+    return BatchPlanner(
+        config.method,
+        policy,
+        norm,
+        spec,
+        planner_cfg,
+        default_target=float(data_doc["max_episode_return"]),
+        n_envs=n_envs,
+        truncated=truncated,
+        predictor=predictor,
+        uncertain_policy=uncertain_policy,
+        global_targets=global_targets,
+        min_uncertain=config.segmentation.min_uncertain,
+    )
+
+
+def load_planner(run_dir: str | Path, device: str = "cpu", **overrides: Any) -> Planner:
+    """The planner of a fitted run for one environment (``Planner``)."""
+    return Planner(load_batch_planner(run_dir, 1, device, **overrides))

@@ -1,0 +1,238 @@
+"""The run directory of ``unrest fit``: its layout, its documents and the loaders that read it.
+
+``unrest.pipeline.fit`` writes a run directory through this module; the planner, the report,
+the diagnostics and the evaluation read it through this module. Layout::
+
+    RUN/run.json                 {"config": the FitConfig, "dataset": its name}
+    RUN/data.json                data_document: obs_dim, action spec, normalisation, returns
+    RUN/STAGE/config.json        the part of the configuration the stage depends on
+    RUN/STAGE/done.json          the stage's summary; it exists once the stage is finished
+    RUN/returns/model_{a,s}      ensembles A and S          (safetensors + JSON, each)
+    RUN/uncertainty/labels.npz   u_t and the segmentation of every step
+    RUN/policy/policy            the decision transformer (and policy_uncertain, a variant)
+    RUN/policy/global_targets.npz  per-timestep quantiles of the one-hot's global return
+    RUN/truncated/truncated      R^h_phi
+    RUN/predictor/               u_psi
+    RUN/baseline/METHOD          a MARWIL, IQL or CQL model
+
+Layer: above ``data``, ``models`` and ``uncertainty``, below ``planning``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from unrest.config import FitConfig, GPTConfig, PolicyConfig, from_dict, to_dict
+from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
+from unrest.data.windows import PackedDataset
+from unrest.engine.checkpoint import (
+    atomic_write_bytes,
+    atomic_write_json,
+    load_model_document,
+    load_weights,
+    read_json,
+)
+from unrest.models.decision import DecisionSpec, DecisionTransformer
+from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
+
+STAGES: dict[str, tuple[str, ...]] = {
+    "unrest": ("returns", "uncertainty", "policy", "truncated", "predictor"),
+    "dt": ("policy",),
+    "bc": ("policy",),
+    "marwil": ("baseline",),
+    "iql": ("baseline",),
+    "cql": ("baseline",),
+}
+"""The stages of each method, in the order they run."""
+
+GLOBAL_TARGETS = "global_targets.npz"
+"""In ``RUN/policy``: [T, 21] quantiles of the one-hot's global return at each timestep."""
+
+
+class RunDirError(RuntimeError):
+    """The run directory belongs to another configuration or lacks a finished stage."""
+
+
+def _as_json(obj: Any) -> Any:
+    """``obj`` as it reads back from a JSON file (tuples become lists), for comparisons."""
+    return json.loads(json.dumps(obj))
+
+
+# ---------------------------------------------------------------------------------------------
+# run.json and data.json
+
+
+def data_document(
+    dataset: EpisodeDataset, norm: NormStats, packed: PackedDataset
+) -> dict[str, Any]:
+    """The data-level facts every stage and the planner share."""
+    global_returns = packed.returns(1.0)
+    episode_returns = np.array([ep.total_reward for ep in dataset.episodes])
+    return {
+        "name": dataset.name,
+        "obs_dim": dataset.obs_dim,
+        "action_spec": dataset.action_spec.to_json(),
+        "norm": norm.to_json(),
+        "n_episodes": dataset.n_episodes,
+        "n_transitions": len(dataset),
+        "global_return_low": float(global_returns.min()),
+        "global_return_high": float(global_returns.max()),
+        "max_episode_return": float(episode_returns.max()),
+        "mean_episode_return": float(episode_returns.mean()),
+    }
+
+
+def write_run_document(run_dir: Path, config: FitConfig, dataset_name: str) -> None:
+    """Write ``run.json``, refusing a directory that holds another method's run."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    run_path = run_dir / "run.json"
+    if run_path.is_file():
+        found = read_json(run_path)
+        if found.get("config", {}).get("method") != config.method:
+            raise RunDirError(
+                f"{run_dir} holds a {found['config']['method']!r} run, not "
+                f"{config.method!r}; use a new --out directory"
+            )
+    atomic_write_json(run_path, _as_json({"config": to_dict(config), "dataset": dataset_name}))
+
+
+def write_data_document(run_dir: Path, doc: dict[str, Any]) -> None:
+    """Write ``data.json``, refusing a run that was fitted on other data."""
+    data_path = run_dir / "data.json"
+    if data_path.is_file() and read_json(data_path)["norm"] != _as_json(doc["norm"]):
+        raise RunDirError(f"{run_dir} was fitted on other data; use a new --out directory")
+    atomic_write_json(data_path, doc)
+
+
+def run_config(run_dir: Path) -> FitConfig:
+    """The configuration a run was fitted with."""
+    return from_dict(FitConfig, read_json(Path(run_dir) / "run.json")["config"])
+
+
+def read_data_document(run_dir: Path) -> tuple[dict[str, Any], NormStats, ActionSpec]:
+    doc = read_json(Path(run_dir) / "data.json")
+    return doc, NormStats.from_json(doc["norm"]), ActionSpec.from_json(doc["action_spec"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Stage bookkeeping
+
+
+def stage_config(config: FitConfig, stage: str) -> dict[str, Any]:
+    """The part of the configuration a stage's result depends on."""
+    full = to_dict(config)
+    common = {"method": config.method, "seed": config.seed}
+    parts: list[str] = {
+        "returns": ["returns"],
+        "uncertainty": ["returns", "segmentation"],
+        "policy": ["returns", "segmentation", "policy"]
+        if config.method == "unrest"
+        else ["policy"],
+        "truncated": ["truncated", "segmentation"]
+        if config.truncated.targets == "windows"
+        else ["returns", "truncated", "segmentation"],
+        "predictor": ["returns", "segmentation", "predictor"],
+        "baseline": [str(config.method)],
+    }[stage]
+    return {**common, **{p: full[p] for p in parts}}
+
+
+def is_finished(run_dir: Path, stage: str) -> bool:
+    return (Path(run_dir) / stage / "done.json").is_file()
+
+
+def require_finished(run_dir: Path, stages: tuple[str, ...]) -> None:
+    """Refuse a run whose ``stages`` are not all finished."""
+    for stage in stages:
+        if not is_finished(run_dir, stage):
+            raise RunDirError(f"{run_dir} is not fully fitted: stage {stage!r} is unfinished")
+
+
+def begin_stage(run_dir: Path, config: FitConfig, stage: str) -> bool:
+    """True when the stage must run; refuses a directory made with another configuration."""
+    directory = run_dir / stage
+    wanted = stage_config(config, stage)
+    config_path = directory / "config.json"
+    if config_path.is_file():
+        if read_json(config_path) != _as_json(wanted):
+            raise RunDirError(
+                f"{directory} was made with a different configuration; use a new --out "
+                "directory or delete this stage to refit it"
+            )
+    else:
+        atomic_write_json(config_path, wanted)
+    return not is_finished(run_dir, stage)
+
+
+def finish_stage(run_dir: Path, stage: str, summary: dict[str, Any]) -> None:
+    atomic_write_json(run_dir / stage / "done.json", summary)
+
+
+def stage_summary(run_dir: Path, stage: str) -> dict[str, Any]:
+    """A finished stage's ``done.json``."""
+    return dict(read_json(Path(run_dir) / stage / "done.json"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Arrays: the uncertainty labels and the global-return table
+
+
+def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    buffer = io.BytesIO()
+    np.savez(buffer, allow_pickle=False, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def load_npz(path: Path) -> dict[str, np.ndarray]:
+    if not path.is_file():
+        raise RunDirError(f"missing file: {path}")
+    with np.load(path, allow_pickle=False) as f:
+        return {k: f[k] for k in f.files}
+
+
+def load_labels(run_dir: Path) -> dict[str, np.ndarray]:
+    """``uncertainty/labels.npz``: u_t, the ensembles' moments and the segmentation, [N] each."""
+    return load_npz(Path(run_dir) / "uncertainty" / "labels.npz")
+
+
+def run_eps(run_dir: Path) -> float:
+    """The threshold eps the uncertainty stage resolved."""
+    return float(stage_summary(run_dir, "uncertainty")["eps"])
+
+
+def global_condition(packed: PackedDataset, policy: PolicyConfig) -> np.ndarray:
+    """[N] the global return UNREST's one-hot encodes, by ``policy.global_return``."""
+    if policy.global_return == "window":
+        return packed.window_returns(policy.global_return_window)
+    return packed.returns(1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Models
+
+
+def spec_from_json(cls: type, d: dict[str, Any]) -> Any:
+    """A model spec dataclass from its saved JSON (the GPT trunk config nested in it)."""
+    fields = dict(d)
+    fields["gpt"] = from_dict(GPTConfig, fields["gpt"])
+    return cls(**fields)
+
+
+def load_return_model(directory: Path, name: str, device: torch.device) -> ReturnTransformer:
+    doc = load_model_document(directory, name)
+    model = ReturnTransformer(spec_from_json(ReturnModelSpec, doc["spec"])).to(device)
+    load_weights(directory, name, model, device)
+    return model
+
+
+def load_decision_model(directory: Path, name: str, device: torch.device) -> DecisionTransformer:
+    doc = load_model_document(directory, name)
+    model = DecisionTransformer(spec_from_json(DecisionSpec, doc["spec"])).to(device)
+    load_weights(directory, name, model, device)
+    return model
