@@ -571,9 +571,9 @@ def diagnose(
     flags (leave-one-out on the run's own data) and, with --env, the global-return bins the
     planner feeds against those it realises. `unrest report RUN` draws the figure again."""
     from unrest.data.io import load_dataset
-    from unrest.engine.checkpoint import atomic_write_json
     from unrest.evaluation.diagnose import diagnose as run_diagnose
     from unrest.evaluation.diagnose import plot_diagnostics
+    from unrest.files import atomic_write_json
 
     if not (run / "run.json").is_file():
         raise ConfigError(f"{run} is not a fitted run directory (no run.json)")

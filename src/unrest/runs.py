@@ -31,13 +31,8 @@ import torch
 from unrest.config import FitConfig, GPTConfig, PolicyConfig, from_dict, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset
-from unrest.engine.checkpoint import (
-    atomic_write_bytes,
-    atomic_write_json,
-    load_model_document,
-    load_weights,
-    read_json,
-)
+from unrest.engine.checkpoint import load_model_document, load_weights
+from unrest.files import atomic_write_bytes, atomic_write_json, read_json
 from unrest.models.decision import DecisionSpec, DecisionTransformer
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 

@@ -38,7 +38,8 @@ from unrest.baselines.iql import expectile_loss
 from unrest.config import TrainConfig, field_help, from_dict, to_dict
 from unrest.data.episode import ActionSpec, Episode, EpisodeDataset
 from unrest.data.windows import pack
-from unrest.engine.trainer import inference, train
+from unrest.engine.inference import inference
+from unrest.engine.trainer import train
 from unrest.evaluation.evaluate import rollout
 
 CPU = torch.device("cpu")

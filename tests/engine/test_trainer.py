@@ -24,9 +24,9 @@ from unrest.engine.checkpoint import (
     save_model,
     save_tensors,
 )
+from unrest.engine.inference import inference
 from unrest.engine.trainer import (
     derived_steps,
-    inference,
     make_optimizer,
     train,
     warmup_scheduler,

@@ -16,8 +16,8 @@ from tests.conftest import BOX_SPEC, random_dataset
 from unrest.config import resolve_fit_config
 from unrest.data.episode import EpisodeDataset
 from unrest.data.io import save_dataset
-from unrest.engine.checkpoint import read_json
 from unrest.evaluation import report
+from unrest.files import read_json
 from unrest.pipeline.fit import fit
 from unrest.planning import load_planner
 from unrest.runs import load_npz

@@ -64,7 +64,7 @@ class _Zero:
         self.n = n
         self.info: dict[str, np.ndarray] = {}
 
-    def reset(self, target_return: float | None = None, rows: np.ndarray | None = None) -> None:
+    def reset(self, rows: np.ndarray | None = None, seeds: np.ndarray | None = None) -> None:
         pass
 
     def act(self, observations: np.ndarray, rewards: np.ndarray) -> np.ndarray:

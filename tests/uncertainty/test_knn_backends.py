@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from unrest.engine.checkpoint import atomic_write_json
+from unrest.files import atomic_write_json
 from unrest.uncertainty.predictors import (
     EXACT_UP_TO,
     ExactIndex,

@@ -11,7 +11,8 @@ import torch
 from unrest.config import GPTConfig
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, pack
-from unrest.engine.checkpoint import CheckpointError, atomic_write_json
+from unrest.engine.checkpoint import CheckpointError
+from unrest.files import atomic_write_json
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer, mixture_moments
 from unrest.uncertainty.estimate import label_uncertainty, resolve_threshold
 from unrest.uncertainty.kl import kl_divergence

@@ -197,8 +197,7 @@ def load_baseline_policy(
     device: torch.device,
 ) -> BaselinePolicy:
     """The trained baseline in ``out_dir`` as a deterministic ``BatchPolicy`` for ``n_envs``
-    envs (typed as the concrete class: importing the protocol from ``unrest.evaluation`` here
-    would make an import cycle once ``unrest.pipeline.fit`` imports this package)."""
+    envs."""
     module, doc = load_baseline_module(method, out_dir, device)
     saved = ActionSpec.from_json(doc["spec"]["action_spec"])
     if saved != action_spec:

@@ -18,7 +18,7 @@ from torch import nn
 
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset, unscale_actions
-from unrest.engine.trainer import inference
+from unrest.engine.inference import inference
 
 
 def mlp(in_dim: int, out_dim: int, hidden: Sequence[int]) -> nn.Sequential:
@@ -195,8 +195,8 @@ class BaselineModule(nn.Module):
 class BaselinePolicy:
     """A trained baseline as a ``BatchPolicy`` for N environments.
 
-    Stateless (every baseline is Markov), so ``reset`` only exists for the interface and
-    ``target_return`` is ignored.
+    Stateless (every baseline is Markov), so ``reset`` only exists for the interface; its
+    ``seeds`` and ``target_return`` (the planner's keyword) are ignored.
     """
 
     def __init__(
@@ -212,7 +212,12 @@ class BaselinePolicy:
         self.device, self.method = device, method
         self.info: dict[str, np.ndarray] = {}
 
-    def reset(self, target_return: float | None = None, rows: np.ndarray | None = None) -> None:
+    def reset(
+        self,
+        rows: np.ndarray | None = None,
+        seeds: np.ndarray | None = None,
+        target_return: float | None = None,
+    ) -> None:
         self.info = {}
 
     def act(self, observations: np.ndarray, rewards: np.ndarray) -> np.ndarray:

@@ -1,13 +1,15 @@
 """Offline datasets: episodes, their readers and writers, and collecting them from an env."""
 
-from unrest.data.collect import (
+from unrest.data.collect import collect_episodes, policy_seed, rollout
+from unrest.data.episode import (
+    ActionSpec,
+    DataError,
+    Episode,
+    EpisodeDataset,
+    NormStats,
     action_spec_from_space,
-    collect_episodes,
-    policy_seed,
-    rollout,
     space_from_action_spec,
 )
-from unrest.data.episode import ActionSpec, DataError, Episode, EpisodeDataset, NormStats
 from unrest.data.io import (
     DatasetNotFoundError,
     describe_dataset,

@@ -21,44 +21,15 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from unrest.data.episode import ActionSpec, DataError, Episode
-from unrest.envs import Expert
+from unrest.data.episode import DataError, Episode, action_spec_from_space
+from unrest.rollout import Policy
 
 EnvFactory = Callable[[], gym.Env]
-PolicyFactory = Callable[[gym.Env, int], Expert]
+PolicyFactory = Callable[[gym.Env, int], Policy]
 
 # Second word of the policy's SeedSequence entropy; keeps the policy's stream apart from the
 # env's even though both derive from the same episode seed.
 _POLICY_STREAM = 0x5EED
-
-
-def action_spec_from_space(space: gym.Space[Any]) -> ActionSpec:
-    """The :class:`ActionSpec` of a flat ``Box`` (shape ``[dim]``) or a ``Discrete(n)`` space."""
-    if isinstance(space, gym.spaces.Discrete):
-        if int(space.start) != 0:
-            raise DataError(f"action space {space}: a Discrete space must start at 0")
-        return ActionSpec(kind="discrete", dim=1, n=int(space.n))
-    if isinstance(space, gym.spaces.Box):
-        if len(space.shape) != 1:
-            raise DataError(f"action space {space}: a Box action space must be flat, shape [dim]")
-        return ActionSpec(
-            kind="box",
-            dim=int(space.shape[0]),
-            low=tuple(float(v) for v in space.low),
-            high=tuple(float(v) for v in space.high),
-        )
-    raise DataError(f"action space {space}: only Box and Discrete action spaces are supported")
-
-
-def space_from_action_spec(spec: ActionSpec) -> gym.Space[Any]:
-    """The gymnasium space of ``spec``; Box bounds stay float64 so they round-trip exactly."""
-    if spec.is_discrete:
-        return gym.spaces.Discrete(spec.n)
-    return gym.spaces.Box(
-        low=np.asarray(spec.low, dtype=np.float64),
-        high=np.asarray(spec.high, dtype=np.float64),
-        dtype=np.float64,
-    )
 
 
 def policy_seed(env_seed: int) -> int:

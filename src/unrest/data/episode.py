@@ -4,6 +4,7 @@ An :class:`Episode` follows Minari's layout: ``T`` steps carry ``T + 1`` observa
 observation after the last action included), and termination and truncation are kept apart.
 Everything downstream (returns, windows, uncertainty) reads only the first ``T``
 observations, so a format that stores no final observation still loads (see ``unrest.data.io``).
+An :class:`ActionSpec` converts to and from the gymnasium action space it describes.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+import gymnasium as gym
 import numpy as np
 
 ActionKind = Literal["box", "discrete"]
@@ -69,6 +71,35 @@ class ActionSpec:
             high=tuple(float(v) for v in d.get("high", [])),
             n=int(d.get("n", 0)),
         )
+
+
+def action_spec_from_space(space: gym.Space[Any]) -> ActionSpec:
+    """The :class:`ActionSpec` of a flat ``Box`` (shape ``[dim]``) or a ``Discrete(n)`` space."""
+    if isinstance(space, gym.spaces.Discrete):
+        if int(space.start) != 0:
+            raise DataError(f"action space {space}: a Discrete space must start at 0")
+        return ActionSpec(kind="discrete", dim=1, n=int(space.n))
+    if isinstance(space, gym.spaces.Box):
+        if len(space.shape) != 1:
+            raise DataError(f"action space {space}: a Box action space must be flat, shape [dim]")
+        return ActionSpec(
+            kind="box",
+            dim=int(space.shape[0]),
+            low=tuple(float(v) for v in space.low),
+            high=tuple(float(v) for v in space.high),
+        )
+    raise DataError(f"action space {space}: only Box and Discrete action spaces are supported")
+
+
+def space_from_action_spec(spec: ActionSpec) -> gym.Space[Any]:
+    """The gymnasium space of ``spec``; Box bounds stay float64 so they round-trip exactly."""
+    if spec.is_discrete:
+        return gym.spaces.Discrete(spec.n)
+    return gym.spaces.Box(
+        low=np.asarray(spec.low, dtype=np.float64),
+        high=np.asarray(spec.high, dtype=np.float64),
+        dtype=np.float64,
+    )
 
 
 @dataclass(frozen=True, eq=False)

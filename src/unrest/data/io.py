@@ -51,8 +51,14 @@ import gymnasium as gym
 import h5py
 import numpy as np
 
-from unrest.data.collect import action_spec_from_space, space_from_action_spec
-from unrest.data.episode import ActionSpec, DataError, Episode, EpisodeDataset
+from unrest.data.episode import (
+    ActionSpec,
+    DataError,
+    Episode,
+    EpisodeDataset,
+    action_spec_from_space,
+    space_from_action_spec,
+)
 
 PathLike = str | os.PathLike[str]
 Format = Literal["npz", "hdf5", "minari"]

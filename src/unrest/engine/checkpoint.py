@@ -2,8 +2,8 @@
 
 A saved model is ``NAME.safetensors`` (tensors only; loading it cannot run code) beside
 ``NAME.json`` (format version, package version, the spec that rebuilds the module, and any
-statistics such as normalisation). Every file is written to a temporary sibling and renamed
-into place, so an interrupted write leaves the previous file intact and never a torn one.
+statistics such as normalisation). Every file is written atomically (``unrest.files``), so an
+interrupted write leaves the previous file intact and never a torn one.
 
 Deviation note: the authors' checkpoints pickle model classes and the whole raw dataset, so
 loading one runs code and needs their source tree (github.com/Emiyalzn/CoRL24-UNREST,
@@ -12,9 +12,6 @@ DESIGN 7). Ours hold tensors and JSON only, and a pickle where weights belong is
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -23,52 +20,25 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-import unrest
+from unrest._version import __version__
+from unrest.files import CheckpointError, atomic_path, atomic_write_json, read_json
 
 FORMAT_VERSION = 1
 
-
-class CheckpointError(RuntimeError):
-    """A checkpoint is missing, corrupt, of another format version, or not safetensors."""
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
-
-
-def read_json(path: Path) -> Any:
-    if not path.is_file():
-        raise CheckpointError(f"missing file: {path}")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{path} is not valid JSON ({e})") from e
+__all__ = [
+    "FORMAT_VERSION",
+    "CheckpointError",
+    "load_model_document",
+    "load_tensors",
+    "load_weights",
+    "save_model",
+    "save_tensors",
+]
 
 
 def save_tensors(path: Path, tensors: Mapping[str, torch.Tensor]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp:
+        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp))
 
 
 def load_tensors(path: Path, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
@@ -113,7 +83,7 @@ def save_model(
         directory / f"{name}.json",
         {
             "format_version": FORMAT_VERSION,
-            "package_version": unrest.__version__,
+            "package_version": __version__,
             "spec": dict(spec),
             "extra": dict(extra or {}),
         },

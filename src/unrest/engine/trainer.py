@@ -11,12 +11,11 @@ a checkpoint directory that the pointer does not name is an unfinished write and
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import math
 import shutil
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,21 +26,11 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from unrest.config import TrainConfig
-from unrest.engine.checkpoint import (
-    atomic_write_json,
-    load_tensors,
-    read_json,
-    save_tensors,
-)
+from unrest.engine.checkpoint import load_tensors, save_tensors
+from unrest.files import atomic_write_json, read_json
 
 LossFn = Callable[[np.random.Generator], torch.Tensor]
 """Draws a batch with the given generator and returns the scalar training loss."""
-
-
-def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
 
 
 def derived_steps(cfg: TrainConfig, n_samples: int) -> int:
@@ -55,24 +44,6 @@ def derived_steps(cfg: TrainConfig, n_samples: int) -> int:
 
 def step_seed(seed: int, step: int) -> int:
     return int(np.random.SeedSequence([seed, step]).generate_state(1)[0])
-
-
-@contextlib.contextmanager
-def inference(module: nn.Module) -> Iterator[None]:
-    """Eval mode and no autograd for the duration; the previous mode is restored after.
-
-    The authors' GPT forward switched itself back to training mode, so their uncertainty was
-    estimated with dropout on (DESIGN 7); every inference here goes through this guard.
-    """
-    was_training = module.training
-    if was_training:  # eval() walks every submodule: skip it on the planner's hot path
-        module.eval()
-    try:
-        with torch.no_grad():
-            yield
-    finally:
-        if was_training:
-            module.train(True)
 
 
 def make_optimizer(module: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:

@@ -1,6 +1,8 @@
 """Stochastic environments registered with gymnasium, each shipped with an expert.
 
-This package stands apart from the model stages: it imports gymnasium and numpy only.
+This package stands apart from the model stages: at run time it imports no other part of
+``unrest`` (only gymnasium, numpy and, for the town, SUMO); an expert is typed as the ``Policy``
+protocol of ``unrest.rollout``.
 ``unrest collect`` rolls an env's expert out to build a dataset; ``unrest evaluate`` reads the
 episode metrics each env reports in the ``info`` of its last step (see ``EPISODE_METRICS``).
 """
@@ -9,22 +11,15 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
-import numpy as np
 
-
-class Expert(Protocol):
-    """A behaviour policy: ``reset`` at the start of an episode, then ``act`` every step."""
-
-    def reset(self, seed: int | None = None) -> None: ...
-
-    def act(self, observation: np.ndarray) -> Any: ...
-
+if TYPE_CHECKING:
+    from unrest.rollout import Policy
 
 # env id -> "module:attribute" of the env class and of the expert factory.
-# An expert factory is called as factory(env, seed) and returns an Expert; it may look at the
+# An expert factory is called as factory(env, seed) and returns a Policy; it may look at the
 # unwrapped env (a privileged expert) but the learners only ever see observations.
 _ENVS: dict[str, tuple[str, str]] = {
     "unrest/Gambling-v0": ("unrest.envs.gambling:GamblingEnv", "unrest.envs.gambling:make_expert"),
@@ -58,11 +53,11 @@ def env_ids() -> tuple[str, ...]:
     return tuple(_ENVS)
 
 
-def make_expert(env_id: str, env: gym.Env, seed: int | None = None) -> Expert:
+def make_expert(env_id: str, env: gym.Env, seed: int | None = None) -> Policy:
     """The expert that ships with a registered env; KeyError names the ids that have one."""
     if env_id not in _ENVS:
         raise KeyError(f"no expert for env {env_id!r}; envs with an expert: {', '.join(_ENVS)}")
-    factory: Callable[[gym.Env, int | None], Expert] = _load(_ENVS[env_id][1])
+    factory: Callable[[gym.Env, int | None], Policy] = _load(_ENVS[env_id][1])
     return factory(env, seed)
 
 

@@ -31,7 +31,7 @@ import torch
 from unrest.config import FitConfig
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, gather, pack, timestep_quantiles, window_index
-from unrest.engine.trainer import inference, resolve_device
+from unrest.engine.inference import inference, resolve_device
 from unrest.evaluation.evaluate import make_envs, rollout
 from unrest.models.decision import DecisionTransformer
 from unrest.planning import load_batch_planner

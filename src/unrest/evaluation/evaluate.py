@@ -25,24 +25,16 @@ from tqdm.auto import tqdm
 import unrest.envs
 from unrest.baselines import BASELINE_CONFIGS, load_baseline_policy
 from unrest.baselines.common import BaselinePolicy
-from unrest.engine.checkpoint import atomic_write_json
-from unrest.engine.trainer import resolve_device
+from unrest.engine.inference import resolve_device
+from unrest.files import atomic_write_json
 from unrest.planning import BatchPlanner, load_batch_planner
+from unrest.rollout import BatchPolicy
 from unrest.runs import read_data_document, require_finished, run_config
 
 
-class BatchPolicy(Protocol):
-    """N rows acting at once: ``reset(rows=...)`` then ``act(obs [N, d], rewards [N])``."""
-
-    info: dict[str, np.ndarray]
-
-    def reset(self, target_return: float | None = None, rows: np.ndarray | None = None) -> None: ...
-
-    def act(self, observations: np.ndarray, rewards: np.ndarray) -> np.ndarray: ...
-
-
 class ExpertBatch:
-    """The env's own expert for every row (``--policy expert``); episode-seeded by ``start``."""
+    """The env's own expert for every row (``--policy expert``), reseeded from each episode's
+    env seed."""
 
     def __init__(self, env_id: str, envs: Sequence[gym.Env], seed: int) -> None:
         self.envs = envs
@@ -50,14 +42,12 @@ class ExpertBatch:
             unrest.envs.make_expert(env_id, env.unwrapped, seed + i) for i, env in enumerate(envs)
         ]
         self.info: dict[str, np.ndarray] = {}
-        self._episode_seed = np.zeros(len(envs), np.int64)
 
-    def start(self, row: int, episode_seed: int) -> None:
-        self._episode_seed[row] = episode_seed
-
-    def reset(self, target_return: float | None = None, rows: np.ndarray | None = None) -> None:
-        for row in range(len(self.envs)) if rows is None else rows:
-            self.experts[row].reset(seed=int(self._episode_seed[row]) + 1_000_003)
+    def reset(self, rows: np.ndarray | None = None, seeds: np.ndarray | None = None) -> None:
+        rows = np.arange(len(self.envs)) if rows is None else np.asarray(rows)
+        for i, row in enumerate(rows):
+            seed = None if seeds is None else int(seeds[i]) + 1_000_003
+            self.experts[row].reset(seed=seed)
 
     def act(self, observations: np.ndarray, rewards: np.ndarray) -> np.ndarray:
         return np.stack(
@@ -168,11 +158,9 @@ def rollout(
         if on_start is not None:
             on_start(episode)
         slots[row] = _Slot(episode=episode, seed=seed + episode)
-        if isinstance(policy, ExpertBatch):
-            policy.start(row, seed + episode)
         obs[row], _ = envs[row].reset(seed=seed + episode)
         rewards[row] = 0.0
-        policy.reset(rows=np.array([row]))
+        policy.reset(rows=np.array([row]), seeds=np.array([seed + episode]))
 
     for row in range(n):
         start(row)

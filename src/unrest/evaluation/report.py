@@ -520,7 +520,7 @@ def return_predictions(
     import torch
 
     from unrest.data.windows import WindowIndex, gather, history_index, pack
-    from unrest.engine.trainer import inference, resolve_device
+    from unrest.engine.inference import inference, resolve_device
     from unrest.models.return_model import mixture_moments
 
     run_dir = Path(run_dir)

@@ -30,7 +30,8 @@ from typing import Any
 import gymnasium as gym
 import torch
 
-from unrest.evaluation.evaluate import Attempts, BatchPolicy, Job, Setting, run_group
+from unrest.evaluation.evaluate import Attempts, Job, Setting, run_group
+from unrest.rollout import BatchPolicy
 
 
 def _close(envs: Sequence[gym.Env]) -> None:

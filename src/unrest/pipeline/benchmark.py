@@ -31,10 +31,9 @@ from typing import Any
 import numpy as np
 import torch
 
-import unrest
+from unrest._version import __version__
 from unrest.config import TRAINED_MODELS, ConfigError, FitConfig, Method, resolve_fit_config
 from unrest.data.io import load_dataset, save_dataset
-from unrest.engine.checkpoint import atomic_write_bytes, atomic_write_json
 from unrest.evaluation.evaluate import (
     ExpertPolicy,
     PolicyRecipe,
@@ -45,6 +44,7 @@ from unrest.evaluation.evaluate import (
     freeze,
     run_policy,
 )
+from unrest.files import atomic_write_bytes, atomic_write_json
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
 from unrest.runs import STAGES, is_finished, stage_config
@@ -216,7 +216,7 @@ def record_suite(out: Path, suite: Suite, seeds: Sequence[int]) -> None:
     record = {
         **described,
         "seeds": list(seeds),
-        "package_version": unrest.__version__,
+        "package_version": __version__,
         "torch_version": torch.__version__,
         "machine": {
             "platform": platform.platform(),

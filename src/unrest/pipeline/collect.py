@@ -9,8 +9,8 @@ from typing import Any
 import gymnasium as gym
 
 import unrest.envs
-from unrest.data.collect import action_spec_from_space, collect_episodes
-from unrest.data.episode import EpisodeDataset
+from unrest.data.collect import collect_episodes
+from unrest.data.episode import EpisodeDataset, action_spec_from_space
 from unrest.data.io import save_dataset
 
 # Per-step info entries our envs report and datasets keep (see ``unrest.envs``).

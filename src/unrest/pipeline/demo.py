@@ -21,7 +21,6 @@ import numpy as np
 
 from unrest.config import Method, resolve_fit_config
 from unrest.data.io import save_dataset
-from unrest.engine.checkpoint import atomic_write_bytes, atomic_write_json
 from unrest.evaluation.evaluate import (
     ExpertPolicy,
     PolicyRecipe,
@@ -32,6 +31,7 @@ from unrest.evaluation.evaluate import (
     run_policy,
 )
 from unrest.evaluation.plots import plot_uncertainty_episode
+from unrest.files import atomic_write_bytes, atomic_write_json
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
 from unrest.runs import load_labels

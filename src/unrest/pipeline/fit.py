@@ -28,7 +28,8 @@ from unrest.config import FitConfig, to_dict
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, pack, timestep_quantiles
 from unrest.engine.checkpoint import save_model
-from unrest.engine.trainer import clear_checkpoints, resolve_device, train
+from unrest.engine.inference import resolve_device
+from unrest.engine.trainer import clear_checkpoints, train
 from unrest.models.decision import Condition, DecisionSpec, DecisionTransformer
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.pipeline.batches import (

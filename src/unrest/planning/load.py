@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from unrest.config import merge
-from unrest.engine.trainer import resolve_device
+from unrest.engine.inference import resolve_device
 from unrest.planning.planner import BatchPlanner, Planner
 from unrest.runs import (
     GLOBAL_TARGETS,

@@ -38,7 +38,7 @@ import torch
 from unrest.config import PlannerConfig
 from unrest.data.episode import ActionSpec, NormStats
 from unrest.data.windows import unscale_actions
-from unrest.engine.trainer import inference
+from unrest.engine.inference import inference
 from unrest.models.decision import DecisionTransformer
 from unrest.models.return_model import ReturnTransformer
 from unrest.uncertainty.predictors import UncertaintyPredictor
@@ -169,8 +169,15 @@ class BatchPlanner:
 
     # -----------------------------------------------------------------------------------------
 
-    def reset(self, target_return: float | None = None, rows: np.ndarray | None = None) -> None:
-        """Start new episodes in ``rows`` (all by default) with global target R_1."""
+    def reset(
+        self,
+        rows: np.ndarray | None = None,
+        seeds: np.ndarray | None = None,
+        target_return: float | None = None,
+    ) -> None:
+        """Start new episodes in ``rows`` (all by default) with global target R_1 (None: the
+        configured one). ``seeds`` are unused: a sampling planner (``deterministic=False``) draws
+        from its own ``sample_seed`` stream."""
         rows = np.arange(self.n) if rows is None else np.asarray(rows)
         target = self.config.target_return if target_return is None else target_return
         self.history.clear(rows)
@@ -320,7 +327,7 @@ class Planner:
         return self.batch.method
 
     def reset(self, target_return: float | None = None) -> None:
-        self.batch.reset(target_return)
+        self.batch.reset(target_return=target_return)
 
     def act(self, observation: np.ndarray, reward: float = 0.0) -> Any:
         action = self.batch.act(np.asarray(observation)[None], np.array([reward]))

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from unrest.data.windows import PackedDataset, gather, history_index
-from unrest.engine.trainer import inference
+from unrest.engine.inference import inference
 from unrest.models.return_model import ReturnTransformer, mixture_moments
 from unrest.uncertainty.kl import KLForm, kl_divergence
 

@@ -28,14 +28,10 @@ import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
-from unrest.engine.checkpoint import (
-    CheckpointError,
-    load_tensors,
-    read_json,
-    save_tensors,
-)
-from unrest.engine.checkpoint import atomic_write_json as write_json
-from unrest.engine.trainer import inference
+from unrest.engine.checkpoint import CheckpointError, load_tensors, save_tensors
+from unrest.engine.inference import inference
+from unrest.files import atomic_write_json as write_json
+from unrest.files import read_json
 
 
 class UncertaintyPredictor(Protocol):

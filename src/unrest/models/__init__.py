@@ -1,0 +1,2 @@
+"""The networks: a member-batched GPT trunk, the return transformers and the decision
+transformer."""
