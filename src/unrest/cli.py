@@ -307,8 +307,9 @@ def evaluate(
 ) -> None:
     """Evaluate a fitted run (or the env's expert) and write per-episode results."""
     from unrest.config import deep_update, parse_assignment
-    from unrest.evaluation.evaluate import ExpertPolicy, PolicyRecipe, run_policy
+    from unrest.evaluation.evaluate import ExpertPolicy, run_policy
     from unrest.evaluation.evaluate import evaluate as run_evaluation
+    from unrest.evaluation.jobs import PolicyRecipe
 
     if policy == "expert":
         recipe: PolicyRecipe = ExpertPolicy()

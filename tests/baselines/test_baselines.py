@@ -40,7 +40,7 @@ from unrest.data.episode import ActionSpec, Episode, EpisodeDataset
 from unrest.data.windows import pack
 from unrest.engine.inference import inference
 from unrest.engine.trainer import train
-from unrest.evaluation.evaluate import rollout
+from unrest.evaluation.jobs import rollout
 
 CPU = torch.device("cpu")
 METHODS = ("marwil", "iql", "cql")

@@ -1,6 +1,6 @@
 """Offline datasets: episodes, their readers and writers, and collecting them from an env."""
 
-from unrest.data.collect import collect_episodes, policy_seed, rollout
+from unrest.data.collect import collect_episodes, policy_seed
 from unrest.data.episode import (
     ActionSpec,
     DataError,
@@ -32,7 +32,6 @@ __all__ = [
     "load_dataset",
     "minari_root",
     "policy_seed",
-    "rollout",
     "save_dataset",
     "space_from_action_spec",
     "validate_dataset",

@@ -21,8 +21,8 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from unrest.data.episode import DataError, Episode, action_spec_from_space
-from unrest.rollout import Policy
+from unrest.data.episode import ActionSpec, DataError, Episode, action_spec_from_space
+from unrest.rollout import EpisodePolicies, Policy, Step, lockstep
 
 EnvFactory = Callable[[], gym.Env]
 PolicyFactory = Callable[[gym.Env, int], Policy]
@@ -37,63 +37,67 @@ def policy_seed(env_seed: int) -> int:
     return int(np.random.SeedSequence([env_seed, _POLICY_STREAM]).generate_state(1)[0])
 
 
-def rollout(
-    env: gym.Env,
-    make_policy: PolicyFactory,
-    env_seed: int,
-    info_keys: Sequence[str] = (),
-) -> Episode:
-    """Run one episode until the env terminates or truncates it.
+class _EpisodeRecorder:
+    """``lockstep``'s ``on_step`` for one env: builds each episode's arrays from its steps.
 
-    The policy is built afresh for the episode, so no state carries over from earlier ones.
     Observations must be flat (``[obs_dim]``); they are stored as float32 ``[T + 1, obs_dim]``,
     Box actions as float32 ``[T, act_dim]``, Discrete actions as int64 ``[T]``, and each of
     ``info_keys`` as ``infos[key]`` of shape ``[T, ...]`` taken from the info of every step.
     """
-    spec = action_spec_from_space(env.action_space)
-    seed = policy_seed(env_seed)
-    env.action_space.seed(seed)
-    policy = make_policy(env, seed)
-    policy.reset(seed=seed)
-    obs, _ = env.reset(seed=env_seed)
-    observations = [_flat_observation(obs, env_seed)]
-    actions: list[Any] = []
-    rewards: list[float] = []
-    infos: dict[str, list[Any]] = {key: [] for key in info_keys}
-    terminated = truncated = False
-    while not (terminated or truncated):
-        action = policy.act(observations[-1])
-        obs, reward, terminated, truncated, info = env.step(action)
-        if spec.is_discrete:
-            actions.append(int(action))
+
+    def __init__(
+        self,
+        spec: ActionSpec,
+        seed: int,
+        info_keys: Sequence[str],
+        on_episode: Callable[[int, Episode], None],
+    ) -> None:
+        self.spec, self.seed, self.info_keys, self.on_episode = spec, seed, info_keys, on_episode
+        self.observations: list[np.ndarray] = []
+        self.actions: list[Any] = []
+        self.rewards: list[float] = []
+        self.infos: dict[str, list[Any]] = {}
+
+    def __call__(self, step: Step) -> None:
+        env_seed = self.seed + step.episode
+        if step.t == 0:
+            self.observations = [_flat_observation(step.observation, env_seed)]
+            self.actions, self.rewards = [], []
+            self.infos = {key: [] for key in self.info_keys}
+        if self.spec.is_discrete:
+            self.actions.append(int(step.action))
         else:
-            actions.append(np.asarray(action, dtype=np.float32).reshape(spec.dim))
-        observations.append(_flat_observation(obs, env_seed))
-        rewards.append(float(reward))
-        for key in info_keys:
-            if key not in info:
+            self.actions.append(np.asarray(step.action, dtype=np.float32).reshape(self.spec.dim))
+        self.observations.append(_flat_observation(step.next_observation, env_seed))
+        self.rewards.append(step.reward)
+        for key in self.info_keys:
+            if key not in step.info:
                 raise KeyError(
-                    f"episode with env seed {env_seed}, step {len(rewards) - 1}: info has no "
-                    f"{key!r} (it has {sorted(info)})"
+                    f"episode with env seed {env_seed}, step {step.t}: info has no "
+                    f"{key!r} (it has {sorted(step.info)})"
                 )
-            infos[key].append(info[key])
-    n_steps = len(rewards)
-    terminations = np.zeros(n_steps, dtype=bool)
-    truncations = np.zeros(n_steps, dtype=bool)
-    terminations[-1] = bool(terminated)
-    truncations[-1] = bool(truncated)
-    return Episode(
-        observations=np.stack(observations),
-        actions=(
-            np.asarray(actions, dtype=np.int64)
-            if spec.is_discrete
-            else np.stack(actions).astype(np.float32, copy=False)
-        ),
-        rewards=np.asarray(rewards, dtype=np.float32),
-        terminations=terminations,
-        truncations=truncations,
-        infos={key: np.asarray(values) for key, values in infos.items()},
-    )
+            self.infos[key].append(step.info[key])
+        if step.last:
+            self.on_episode(step.episode, self._episode(step))
+
+    def _episode(self, last: Step) -> Episode:
+        n_steps = len(self.rewards)
+        terminations = np.zeros(n_steps, dtype=bool)
+        truncations = np.zeros(n_steps, dtype=bool)
+        terminations[-1] = last.terminated
+        truncations[-1] = last.truncated
+        return Episode(
+            observations=np.stack(self.observations),
+            actions=(
+                np.asarray(self.actions, dtype=np.int64)
+                if self.spec.is_discrete
+                else np.stack(self.actions).astype(np.float32, copy=False)
+            ),
+            rewards=np.asarray(self.rewards, dtype=np.float32),
+            terminations=terminations,
+            truncations=truncations,
+            infos={key: np.asarray(values) for key, values in self.infos.items()},
+        )
 
 
 def _flat_observation(obs: Any, env_seed: int) -> np.ndarray:
@@ -106,10 +110,32 @@ def _flat_observation(obs: Any, env_seed: int) -> np.ndarray:
     return array
 
 
+def _collect_in(
+    env: gym.Env,
+    make_policy: PolicyFactory,
+    seed: int,
+    episodes: Sequence[int],
+    info_keys: Sequence[str],
+    on_episode: Callable[[int, Episode], None],
+) -> None:
+    """Roll ``episodes`` (indices) of the collection seeded ``seed`` out in ``env``, one after
+    another, each with a policy built afresh, so that no state carries over between them."""
+
+    def build(row_env: gym.Env, row_seed: int) -> Policy:
+        row_env.action_space.seed(row_seed)  # for policies that sample it
+        return make_policy(row_env, row_seed)
+
+    recorder = _EpisodeRecorder(
+        action_spec_from_space(env.action_space), seed, info_keys, on_episode
+    )
+    lockstep([env], EpisodePolicies([env], build, policy_seed), episodes, seed, recorder)
+
+
 @dataclass(frozen=True)
 class _WorkerState:
     env: gym.Env
     make_policy: PolicyFactory
+    seed: int
     info_keys: tuple[str, ...]
 
 
@@ -117,20 +143,22 @@ _worker: _WorkerState | None = None  # one env per worker process, built once by
 
 
 def _init_worker(
-    make_env: EnvFactory, make_policy: PolicyFactory, info_keys: tuple[str, ...]
+    make_env: EnvFactory, make_policy: PolicyFactory, seed: int, info_keys: tuple[str, ...]
 ) -> None:
     global _worker
     env = make_env()
-    _worker = _WorkerState(env=env, make_policy=make_policy, info_keys=info_keys)
+    _worker = _WorkerState(env=env, make_policy=make_policy, seed=seed, info_keys=info_keys)
     # Pool workers exit without atexit hooks; a Finalize with a priority runs at their exit,
     # so simulators get to shut down cleanly.
     Finalize(env, env.close, exitpriority=10)
 
 
-def _worker_rollout(job: tuple[int, int]) -> tuple[int, Episode]:
-    index, env_seed = job
+def _worker_collect(index: int) -> tuple[int, Episode]:
     assert _worker is not None, "worker used before _init_worker"
-    return index, rollout(_worker.env, _worker.make_policy, env_seed, _worker.info_keys)
+    done: list[Episode] = []
+    w = _worker
+    _collect_in(w.env, w.make_policy, w.seed, [index], w.info_keys, lambda i, ep: done.append(ep))
+    return index, done[0]
 
 
 def _require_picklable(*factories: object) -> None:
@@ -171,25 +199,27 @@ def collect_episodes(
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
     keys = tuple(info_keys)
-    jobs = [(i, seed + i) for i in range(n_episodes)]
     episodes: list[Episode | None] = [None] * n_episodes
     with tqdm(total=n_episodes, desc="collect", unit="episode", disable=not progress) as bar:
+
+        def store(i: int, episode: Episode) -> None:
+            episodes[i] = episode
+            bar.update()
+
         if workers == 1:
             env = make_env()
             try:
-                for i, env_seed in jobs:
-                    episodes[i] = rollout(env, make_policy, env_seed, keys)
-                    bar.update()
+                _collect_in(env, make_policy, seed, range(n_episodes), keys, store)
             finally:
                 env.close()
         else:
             _require_picklable(make_env, make_policy)
             context = multiprocessing.get_context("spawn")
             n_procs = min(workers, n_episodes)
-            with context.Pool(n_procs, _init_worker, (make_env, make_policy, keys)) as pool:
-                for i, episode in pool.imap_unordered(_worker_rollout, jobs):
-                    episodes[i] = episode
-                    bar.update()
+            initargs = (make_env, make_policy, seed, keys)
+            with context.Pool(n_procs, _init_worker, initargs) as pool:
+                for i, episode in pool.imap_unordered(_worker_collect, range(n_episodes)):
+                    store(i, episode)
                 pool.close()
                 pool.join()
     return [episode for episode in episodes if episode is not None]

@@ -32,9 +32,10 @@ from unrest.config import FitConfig
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, gather, pack, timestep_quantiles, window_index
 from unrest.engine.inference import inference, resolve_device
-from unrest.evaluation.evaluate import make_envs, rollout
+from unrest.evaluation.jobs import make_envs
 from unrest.models.decision import DecisionTransformer
 from unrest.planning import load_batch_planner
+from unrest.rollout import Step, lockstep
 from unrest.runs import (
     RunDirError,
     global_condition,
@@ -190,16 +191,15 @@ def rollout_conditions(
         if "without dummy tokens" not in str(e):
             raise
         planner, guided = load_batch_planner(run, n_envs=min(episodes, 8), guided=False), False
-    steps: dict[int, list[dict[str, Any]]] = {}
+    steps: dict[int, list[Step]] = {}
     envs = make_envs(env_id, planner.n, env_kwargs)
     try:
-        rollout(
+        lockstep(
             envs,
             planner,
             range(episodes),
             seed,
-            lambda row: None,
-            on_step=lambda ep, step: steps.setdefault(ep, []).append(step),
+            lambda step: steps.setdefault(step.episode, []).append(step),
         )
     finally:
         for env in envs:
@@ -208,17 +208,17 @@ def rollout_conditions(
     spec = planner.policy.spec
     fed, realised, dummy, spans, t_all = [], [], [], [], []
     for ep_steps in steps.values():
-        rewards = np.array([s["reward"] for s in ep_steps])
+        rewards = np.array([s.reward for s in ep_steps])
         if config.policy.global_return == "window":
             c = np.concatenate([[0.0], np.cumsum(rewards)])
             t = np.arange(len(rewards))
             actual = c[np.minimum(t + config.policy.global_return_window, len(rewards))] - c[t]
         else:
             actual = np.cumsum(rewards[::-1])[::-1]
-        fed.append([s["global_condition"] for s in ep_steps])
+        fed.append([s.policy_info["global_condition"] for s in ep_steps])
         realised.append(actual)
-        dummy.append([bool(s["uncertain"]) for s in ep_steps])
-        spans.append([int(s["h"]) for s in ep_steps])
+        dummy.append([bool(s.policy_info["uncertain"]) for s in ep_steps])
+        spans.append([int(s.policy_info["h"]) for s in ep_steps])
         t_all.append(np.arange(len(ep_steps)))
     fed_bins = one_hot_bins(spec, np.concatenate(fed))
     real_bins = one_hot_bins(spec, np.concatenate(realised))

@@ -1,8 +1,9 @@
 """One evaluation path for every policy: fitted runs (UNREST, DT, BC) and env experts.
 
 Episodes run in N environments stepped in lockstep, with one batched policy call per step
-(``rollout``). ``evaluate`` runs that loop in this process (``workers=0``) or in worker
-processes (``unrest.evaluation.workers``), each worker stepping its own lockstep batch. Episode
+(``unrest.evaluation.jobs.rollout``). ``evaluate`` runs that loop in this process
+(``workers=0``), in worker processes (``unrest.evaluation.workers``), each worker stepping its
+own lockstep batch, or as Ray tasks (``unrest.evaluation.ray_executor``). Episode
 ``i`` always uses env seed ``seed + i``, whichever slot or worker runs it, so results do not
 depend on N or on the number of workers. Each finished episode is appended to a JSONL file at
 once; re-running the same command skips the episodes already there, and the summary is
@@ -11,12 +12,12 @@ rewritten atomically.
 
 from __future__ import annotations
 
+import functools
 import json
-import math
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -26,33 +27,16 @@ import unrest.envs
 from unrest.baselines import BASELINE_CONFIGS, load_baseline_policy
 from unrest.baselines.common import BaselinePolicy
 from unrest.engine.inference import resolve_device
+from unrest.evaluation.jobs import Job, PolicyRecipe, Setting, freeze, run_group
+from unrest.evaluation.ray_executor import run_on_ray
+from unrest.evaluation.workers import run_in_workers
 from unrest.files import atomic_write_json
 from unrest.planning import BatchPlanner, load_batch_planner
-from unrest.rollout import BatchPolicy
+from unrest.rollout import BatchPolicy, EpisodePolicies, Policy
 from unrest.runs import read_data_document, require_finished, run_config
 
-
-class ExpertBatch:
-    """The env's own expert for every row (``--policy expert``), reseeded from each episode's
-    env seed."""
-
-    def __init__(self, env_id: str, envs: Sequence[gym.Env], seed: int) -> None:
-        self.envs = envs
-        self.experts = [
-            unrest.envs.make_expert(env_id, env.unwrapped, seed + i) for i, env in enumerate(envs)
-        ]
-        self.info: dict[str, np.ndarray] = {}
-
-    def reset(self, rows: np.ndarray | None = None, seeds: np.ndarray | None = None) -> None:
-        rows = np.arange(len(self.envs)) if rows is None else np.asarray(rows)
-        for i, row in enumerate(rows):
-            seed = None if seeds is None else int(seeds[i]) + 1_000_003
-            self.experts[row].reset(seed=seed)
-
-    def act(self, observations: np.ndarray, rewards: np.ndarray) -> np.ndarray:
-        return np.stack(
-            [np.asarray(e.act(o)) for e, o in zip(self.experts, observations, strict=True)]
-        )
+EXPERT_SEED_OFFSET = 1_000_003
+"""The expert of episode ``i`` is seeded ``seed + i + EXPERT_SEED_OFFSET``, apart from the env."""
 
 
 def load_policy(
@@ -85,123 +69,23 @@ class RunPolicy:
         )
 
 
+def _expert(env_id: str, env: gym.Env, seed: int) -> Policy:
+    return unrest.envs.make_expert(env_id, env.unwrapped, seed)
+
+
 @dataclass(frozen=True)
 class ExpertPolicy:
-    """A picklable recipe for the env's expert."""
+    """A picklable recipe for the env's expert (``--policy expert``), reseeded every episode
+    from its env seed."""
 
     def __call__(self, env_id: str, envs: Sequence[gym.Env], seed: int) -> BatchPolicy:
-        return ExpertBatch(env_id, envs, seed)
-
-
-class PolicyRecipe(Protocol):
-    """Builds the batched policy for some envs; must pickle, to reach worker processes."""
-
-    def __call__(self, env_id: str, envs: Sequence[gym.Env], seed: int) -> BatchPolicy: ...
+        return EpisodePolicies(
+            envs, functools.partial(_expert, env_id), lambda s: s + EXPERT_SEED_OFFSET
+        )
 
 
 def run_policy(run_dir: Path, device: str = "cpu", **overrides: Any) -> RunPolicy:
     return RunPolicy(Path(run_dir), device, tuple(sorted(overrides.items())))
-
-
-@dataclass
-class _Slot:
-    episode: int = -1
-    seed: int = 0
-    ret: float = 0.0
-    length: int = 0
-    u: list[float] = field(default_factory=list)
-    uncertain: int = 0
-
-
-def _scalar_metrics(info: dict[str, Any]) -> dict[str, Any]:
-    """The numeric / boolean entries of a final info, JSON-ready."""
-    out: dict[str, Any] = {}
-    for key, value in info.items():
-        if key.startswith("_"):
-            continue
-        if isinstance(value, bool | np.bool_):
-            out[key] = bool(value)
-        elif isinstance(value, int | float | np.integer | np.floating):
-            out[key] = float(value) if math.isfinite(float(value)) else None
-        elif isinstance(value, str) and len(value) <= 64:  # e.g. why the episode ended
-            out[key] = value
-        elif isinstance(value, dict) and all(
-            isinstance(v, int | np.integer) for v in value.values()
-        ):
-            out[key] = {str(k): int(v) for k, v in value.items()}
-    return out
-
-
-def rollout(
-    envs: Sequence[gym.Env],
-    policy: BatchPolicy,
-    episodes: Sequence[int],
-    seed: int,
-    on_result: Callable[[dict[str, Any]], None],
-    on_start: Callable[[int], None] | None = None,
-    on_step: Callable[[int, dict[str, Any]], None] | None = None,
-) -> None:
-    """Run ``episodes`` (indices) in lockstep over ``envs``; ``on_result(row)`` per episode,
-    and ``on_step(episode, step)`` per step with the policy's info for that row and the
-    reward its action received (the diagnostics read the planner's conditions this way)."""
-    n = len(envs)
-    queue = list(episodes)
-    slots = [_Slot() for _ in range(n)]
-    obs: list[Any] = [None] * n
-    rewards = np.zeros(n)
-
-    def start(row: int) -> None:
-        if not queue:
-            slots[row].episode = -1
-            return
-        episode = queue.pop(0)
-        if on_start is not None:
-            on_start(episode)
-        slots[row] = _Slot(episode=episode, seed=seed + episode)
-        obs[row], _ = envs[row].reset(seed=seed + episode)
-        rewards[row] = 0.0
-        policy.reset(rows=np.array([row]), seeds=np.array([seed + episode]))
-
-    for row in range(n):
-        start(row)
-    template = next(o for o in obs if o is not None) if any(o is not None for o in obs) else None
-    while any(s.episode >= 0 for s in slots):
-        batch = np.stack(
-            [np.asarray(o if o is not None else template, dtype=np.float32) for o in obs]
-        )
-        actions = policy.act(batch, rewards)
-        info = policy.info
-        for row, slot in enumerate(slots):
-            if slot.episode < 0:
-                continue
-            if "u" in info:
-                slot.u.append(float(info["u"][row]))
-                slot.uncertain += int(bool(info["uncertain"][row]))
-            action = actions[row]
-            obs[row], reward, terminated, truncated, step_info = envs[row].step(
-                int(action) if np.ndim(action) == 0 else action
-            )
-            if on_step is not None:
-                step = {k: np.asarray(v)[row].item() for k, v in info.items()}
-                on_step(slot.episode, {**step, "t": slot.length, "reward": float(reward)})
-            slot.ret += float(reward)
-            slot.length += 1
-            rewards[row] = float(reward)
-            if terminated or truncated:
-                result = {
-                    "episode": slot.episode,
-                    "seed": slot.seed,
-                    "return": slot.ret,
-                    "length": slot.length,
-                    "terminated": bool(terminated),
-                    "truncated": bool(truncated),
-                    **_scalar_metrics(step_info),
-                }
-                if slot.u:
-                    result["mean_u"] = float(np.mean(slot.u))
-                    result["share_uncertain"] = slot.uncertain / slot.length
-                on_result(result)
-                start(row)
 
 
 def finished_episodes(path: Path) -> dict[int, dict[str, Any]]:
@@ -238,76 +122,6 @@ def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         if values.size:
             summary[key] = {"mean": float(values.mean()), "std": float(values.std())}
     return summary
-
-
-def make_envs(env_id: str, n: int, env_kwargs: dict[str, Any] | None) -> list[gym.Env]:
-    return [unrest.envs.make(env_id, **(env_kwargs or {})) for _ in range(n)]
-
-
-def freeze(kwargs: dict[str, Any]) -> tuple[tuple[str, Any], ...]:
-    """Keyword arguments as a hashable, ordered tuple (JSON lists become tuples)."""
-
-    def hashable(value: Any) -> Any:
-        if isinstance(value, list | tuple):
-            return tuple(hashable(v) for v in value)
-        if isinstance(value, dict):
-            return tuple(sorted((k, hashable(v)) for k, v in value.items()))
-        return value
-
-    return tuple(sorted((k, hashable(v)) for k, v in kwargs.items()))
-
-
-@dataclass(frozen=True)
-class Setting:
-    """What a worker must build to run an episode: the env and the policy (hashable)."""
-
-    env_id: str
-    env_kwargs: tuple[tuple[str, Any], ...]
-    policy: PolicyRecipe
-    seed: int
-
-    def build(self, n_envs: int) -> tuple[list[gym.Env], BatchPolicy]:
-        envs = make_envs(self.env_id, n_envs, dict(self.env_kwargs))
-        return envs, self.policy(self.env_id, envs, self.seed)
-
-
-@dataclass(frozen=True)
-class Job:
-    """One episode to run and the JSONL file its result goes to."""
-
-    setting: Setting
-    episode: int
-    out: Path
-    label: tuple[tuple[str, Any], ...] = ()
-
-
-class Attempts:
-    """The retry rule every executor shares: an episode that fails is retried once, then
-    recorded as failed with every reason it failed for."""
-
-    MAX_ATTEMPTS = 2
-
-    def __init__(self, on_result: Callable[[Job, dict[str, Any]], None]) -> None:
-        self.on_result = on_result
-        self.reasons: dict[Job, list[str]] = {}
-
-    def charge(self, job: Job, reason: str) -> bool:
-        """Count a failure of ``job``; True when it gets another attempt."""
-        reasons = self.reasons.setdefault(job, [])
-        reasons.append(reason)
-        if len(reasons) < self.MAX_ATTEMPTS:
-            return True
-        self.on_result(
-            job,
-            {
-                "episode": job.episode,
-                "seed": job.setting.seed + job.episode,
-                "failed": True,
-                "reason": "; ".join(reasons),
-                "attempts": len(reasons),
-            },
-        )
-        return False
 
 
 def plan_jobs(
@@ -359,8 +173,6 @@ def run_jobs(
 
     try:
         if ray_address is not None:
-            from unrest.evaluation.ray_executor import run_on_ray
-
             run_on_ray(
                 list(by_key.values()),
                 write,
@@ -375,8 +187,6 @@ def run_jobs(
             for (setting, _), group in groups.items():
                 run_group(setting, group, max(1, min(n_envs, len(group))), write)
         else:
-            from unrest.evaluation.workers import run_in_workers
-
             run_in_workers(
                 list(by_key.values()),
                 write,
@@ -388,32 +198,6 @@ def run_jobs(
         bar.close()
         for sink in sinks.values():
             sink.close()
-
-
-def run_group(
-    setting: Setting,
-    group: Sequence[Job],
-    n_envs: int,
-    write: Callable[[Job, dict[str, Any]], None],
-    built: tuple[list[gym.Env], BatchPolicy] | None = None,
-    on_start: Callable[[int], None] | None = None,
-) -> None:
-    """Run jobs of one setting in lockstep over ``n_envs`` envs (built here unless given)."""
-    envs, policy = built if built is not None else setting.build(n_envs)
-    by_episode = {job.episode: job for job in group}
-    try:
-        rollout(
-            envs,
-            policy,
-            [job.episode for job in group],
-            setting.seed,
-            lambda row: write(by_episode[int(row["episode"])], row),
-            on_start,
-        )
-    finally:
-        if built is None:
-            for env in envs:
-                env.close()
 
 
 def summarize_file(out: Path, episodes: int, header: dict[str, Any]) -> dict[str, Any]:

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from unrest.evaluation.evaluate import Attempts, Job, run_group
+from unrest.evaluation.jobs import Attempts, Job, next_batch, run_group
 
 
 def _run_batch(batch: list[Job], n_envs: int) -> list[dict[str, Any]]:
@@ -61,13 +61,7 @@ def run_on_ray(
     try:
         while pending or running:
             while pending and len(running) < slots:
-                first = pending[0]
-                batch = [j for j in pending if j.setting == first.setting and j.out == first.out][
-                    :n_envs
-                ]
-                for job in batch:
-                    pending.remove(job)
-                submit(batch)
+                submit(next_batch(pending, n_envs))
             done, _ = ray.wait(list(running), num_returns=1, timeout=1.0)
             for ref in done:
                 batch, _ = running.pop(ref)

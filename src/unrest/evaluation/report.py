@@ -41,6 +41,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 
+from unrest.rollout import Step, lockstep
 from unrest.runs import (
     is_finished,
     load_labels,
@@ -261,6 +262,45 @@ def _make_env(env: str | Callable[..., gym.Env], env_kwargs: Mapping[str, Any] |
     return factory(render_mode="rgb_array", **kwargs)
 
 
+class _Camera(gym.Wrapper):
+    """Renders the frame of every state a policy acts on (after the reset, and after each step
+    that neither ends the episode nor reaches ``max_steps``), and ends the episode after
+    ``max_steps`` steps (``cut``: the env had not ended it)."""
+
+    def __init__(self, env: gym.Env, max_steps: int, frame_size: int) -> None:
+        super().__init__(env)
+        self.max_steps, self.frame_size = max_steps, frame_size
+        self.frames: list[np.ndarray] = []
+        self.renders, self.cut, self.t = True, False, 0
+
+    def reset(self, **kwargs: Any) -> Any:
+        out = self.env.reset(**kwargs)
+        self.t = 0
+        self._film()
+        return out
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.t += 1
+        if not (terminated or truncated):
+            if self.t >= self.max_steps:
+                self.cut = truncated = True
+            else:
+                self._film()
+        return obs, reward, terminated, truncated, info
+
+    def _film(self) -> None:
+        if not self.renders:
+            return
+        try:
+            frame = self.env.render()
+        except NotImplementedError:  # gym.Env's default: this env draws nothing
+            self.renders = False
+            return
+        if isinstance(frame, np.ndarray) and frame.ndim == 3:
+            self.frames.append(_thumbnail(frame, self.frame_size))
+
+
 def rollout_trace(
     planner: Any,
     env: gym.Env,
@@ -271,52 +311,33 @@ def rollout_trace(
 ) -> RolloutTrace:
     """Drive ``env`` (made with ``render_mode="rgb_array"``) with ``planner`` for one episode.
 
-    ``planner`` is a :class:`unrest.planning.planner.Planner` (``reset``, ``act(obs, reward)``,
-    ``info`` with ``u``, ``uncertain`` and ``h``). Each step's frame is rendered before acting,
-    so frame t shows s_t, the state u_t is judged on; frames are downsampled to at most
-    ``frame_size`` pixels a side. An env whose ``render`` returns nothing gives no frames.
+    ``planner`` is a :class:`unrest.planning.planner.Planner`; its batch of one rolls out
+    through ``unrest.rollout.lockstep``, and its ``info`` gives ``u``, ``uncertain`` and ``h``.
+    Each step's frame is rendered before acting, so frame t shows s_t, the state u_t is judged
+    on; frames are downsampled to at most ``frame_size`` pixels a side. An env whose
+    ``render`` returns nothing gives no frames.
     """
-    planner.reset()
-    obs, _ = env.reset(seed=seed)
-    reward = 0.0
-    us: list[float] = []
-    flags: list[bool] = []
-    spans: list[int] = []
-    rewards: list[float] = []
-    frames: list[np.ndarray] = []
+    camera = _Camera(env, max_steps, frame_size)
+    steps: list[Step] = []
+    lockstep([camera], planner.batch, [0], seed, steps.append)
+    last = steps[-1]
     metrics: dict[str, Any] = {}
-    renders = True
-    for _ in range(max_steps):
-        if renders:
-            try:
-                frame = env.render()
-            except NotImplementedError:  # gym.Env's default: this env draws nothing
-                frame, renders = None, False
-            if isinstance(frame, np.ndarray) and frame.ndim == 3:
-                frames.append(_thumbnail(frame, frame_size))
-        action = planner.act(obs, reward)
-        info = planner.info
-        us.append(float(info.get("u", 0.0)))
-        flags.append(bool(info.get("uncertain", False)))
-        spans.append(int(info.get("h", 0)))
-        obs, r, terminated, truncated, step_info = env.step(action)
-        reward = float(r)
-        rewards.append(reward)
-        if terminated or truncated:
-            metrics = {
-                k: float(v)
-                for k, v in step_info.items()
-                if isinstance(v, bool | int | float | np.number) and not k.startswith("_")
-            }
-            break
-    if len(frames) != len(us):
-        frames = []  # a renderer that skipped some steps cannot be aligned with u_t
+    if not camera.cut:
+        metrics = {
+            k: float(v)
+            for k, v in last.info.items()
+            if isinstance(v, bool | int | float | np.number) and not k.startswith("_")
+        }
+    frames = camera.frames if len(camera.frames) == len(steps) else []
+    # (a renderer that skipped some steps cannot be aligned with u_t)
     return RolloutTrace(
         seed=int(seed),
-        u=np.asarray(us),
-        uncertain=np.asarray(flags, dtype=bool),
-        h=np.asarray(spans, dtype=np.int64),
-        rewards=np.asarray(rewards),
+        u=np.asarray([float(s.policy_info.get("u", 0.0)) for s in steps]),
+        uncertain=np.asarray(
+            [bool(s.policy_info.get("uncertain", False)) for s in steps], dtype=bool
+        ),
+        h=np.asarray([int(s.policy_info.get("h", 0)) for s in steps], dtype=np.int64),
+        rewards=np.asarray([s.reward for s in steps]),
         frames=frames,
         metrics=metrics,
     )

@@ -4,7 +4,8 @@ Each worker keeps the envs and policy of its current ``Setting`` and runs lockst
 episodes of that setting (``run_group``), rebuilding only when it is handed another setting,
 so that one pool serves a whole benchmark. The parent:
 
-* hands each idle worker a batch of up to ``n_envs`` jobs, preferring its current setting;
+* hands each idle worker a batch of up to ``n_envs`` jobs (``next_batch``), preferring its
+  current setting;
 * restarts a worker whose process died (an exception it could not report, a segfault, a
   SUMO process killed under it) or that sent nothing for ``episode_timeout`` seconds;
 * charges one attempt to every episode that worker had in flight, or to the one episode whose
@@ -30,7 +31,7 @@ from typing import Any
 import gymnasium as gym
 import torch
 
-from unrest.evaluation.evaluate import Attempts, Job, Setting, run_group
+from unrest.evaluation.jobs import Attempts, Job, Setting, next_batch, run_group
 from unrest.rollout import BatchPolicy
 
 
@@ -128,24 +129,13 @@ def run_in_workers(
         worker.conn.close()
         pool[index] = spawn()
 
-    def next_batch(worker: _Worker) -> list[Job]:
-        # Prefer the worker's current setting: a rebuild costs an env start and a model load.
-        # One results file per batch keeps episode indices unique within it.
-        same = [j for j in pending if j.setting == worker.setting]
-        first = same[0] if same else pending[0]
-        setting = first.setting
-        batch = [j for j in pending if j.setting == setting and j.out == first.out][:n_envs]
-        for job in batch:
-            pending.remove(job)
-        worker.setting = setting
-        return batch
-
     pool = [spawn() for _ in range(max(1, min(workers, len(pending))))]
     try:
         while pending or any(w.in_flight for w in pool):
             for w in pool:
                 if w.ready and not w.in_flight and pending:
-                    batch = next_batch(w)
+                    batch = next_batch(pending, n_envs, prefer=w.setting)
+                    w.setting = batch[0].setting
                     w.in_flight = {job.episode: job for job in batch}
                     w.last_message = time.monotonic()
                     w.conn.send(batch)

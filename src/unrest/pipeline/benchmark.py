@@ -36,14 +36,12 @@ from unrest.config import TRAINED_MODELS, ConfigError, FitConfig, Method, resolv
 from unrest.data.io import load_dataset, save_dataset
 from unrest.evaluation.evaluate import (
     ExpertPolicy,
-    PolicyRecipe,
     ResultsFile,
-    Setting,
     evaluate_files,
     finished_episodes,
-    freeze,
     run_policy,
 )
+from unrest.evaluation.jobs import PolicyRecipe, Setting, freeze
 from unrest.files import atomic_write_bytes, atomic_write_json
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit

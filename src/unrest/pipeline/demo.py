@@ -21,15 +21,8 @@ import numpy as np
 
 from unrest.config import Method, resolve_fit_config
 from unrest.data.io import save_dataset
-from unrest.evaluation.evaluate import (
-    ExpertPolicy,
-    PolicyRecipe,
-    ResultsFile,
-    Setting,
-    evaluate_files,
-    freeze,
-    run_policy,
-)
+from unrest.evaluation.evaluate import ExpertPolicy, ResultsFile, evaluate_files, run_policy
+from unrest.evaluation.jobs import PolicyRecipe, Setting, freeze
 from unrest.evaluation.plots import plot_uncertainty_episode
 from unrest.files import atomic_write_bytes, atomic_write_json
 from unrest.pipeline.collect import expert_dataset
