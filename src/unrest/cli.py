@@ -573,7 +573,7 @@ def diagnose(
     planner feeds against those it realises. `unrest report RUN` draws the figure again."""
     from unrest.data.io import load_dataset
     from unrest.evaluation.diagnose import diagnose as run_diagnose
-    from unrest.evaluation.diagnose import plot_diagnostics
+    from unrest.evaluation.figures.diagnostics import plot_diagnostics
     from unrest.files import atomic_write_json
 
     if not (run / "run.json").is_file():

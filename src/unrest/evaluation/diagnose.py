@@ -16,8 +16,8 @@ Each section answers one way an UNREST run can fail while every loss looks fine:
   the return actually realised from there, the share of steps whose fed bin holds < 1% of the
   training steps, the share of steps on the dummy token, and the spans asked for.
 
-The JSON holds every number; :func:`plot_diagnostics` draws them (``unrest report`` finds the
-file in the run directory).
+The JSON holds every number; ``unrest.evaluation.figures.diagnostics.plot_diagnostics`` draws
+them (``unrest report`` finds the file in the run directory).
 """
 
 from __future__ import annotations
@@ -320,77 +320,3 @@ def diagnose(
                 run, env_id, env_kwargs, episodes, seed, train_bins
             )
     return report
-
-
-def plot_diagnostics(report: dict[str, Any], path: Path) -> Path:
-    """Four panels: condition sensitivity; uncertain share per timestep (labels, predictor,
-    rollouts); fed against realised one-hot bins; u at t = 0 against eps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8), layout="constrained")
-    fig.suptitle(
-        f"Diagnostics of {Path(report['run']).name} ({report['method']}) on {report['data']}"
-    )
-    ax = axes[0, 0]
-    sens = report.get("condition_sensitivity", {})
-    ax.bar(list(sens), list(sens.values()), color="tab:blue")
-    ax.set_ylabel("action change, 10th -> 90th percentile (action std / TV)")
-    ax.set_title("Does the policy read its conditions?")
-    ax = axes[0, 1]
-    curves = [
-        (
-            "labels: in uncertain parts",
-            report.get("labels", {}).get("in_uncertain_part_by_timestep"),
-        ),
-        ("predictor: flagged", report.get("flagging", {}).get("flagged_by_timestep")),
-        ("rollouts: dummy token", report.get("rollouts", {}).get("dummy_by_timestep")),
-    ]
-    for label, curve in curves:
-        if curve:
-            ax.plot(curve["timestep"], curve["share"], marker=".", label=label)
-    ax.set_xlabel("timestep")
-    ax.set_ylabel("share of steps")
-    ax.set_title("Uncertain at training and at test time")
-    if any(c for _, c in curves):
-        ax.legend(fontsize=8)
-    ax = axes[1, 0]
-    roll = report.get("rollouts")
-    if roll:
-        ax.scatter(roll["realised_bin"], roll["fed_bin"], s=6, alpha=0.3, color="tab:orange")
-        share = np.asarray(report["global_return_bins"]["training_share"])
-        ax2 = ax.twinx()
-        ax2.bar(np.arange(share.size), share, color="tab:gray", alpha=0.3)
-        ax.set_xlim(-0.5, share.size - 0.5)
-        ax.set_ylim(-0.5, share.size - 0.5)
-        ax2.set_ylabel("training share of the bin")
-        ax.set_title(
-            f"One-hot: fed vs realised bin ({100 * roll['share_fed_in_rare_bins']:.0f}% "
-            f"fed in bins < {100 * RARE_BIN:g}% of training)"
-        )
-    else:
-        ax.set_title("One-hot: no rollouts (pass --env)")
-    ax.set_xlabel("bin of the realised return")
-    ax.set_ylabel("bin fed")
-    ax = axes[1, 1]
-    labels = report.get("labels")
-    if labels:
-        q = labels["u_at_t0"]["quantiles"]
-        ax.bar(
-            ["t=0 q10", "t=0 q50", "t=0 q90"], [q["0.1"], q["0.5"], q["0.9"]], color="tab:purple"
-        )
-        ax.bar(
-            ["t>0 q50", "t>0 q90", "t>0 q99"],
-            [labels["u_labelled_quantiles"][k] for k in ("0.5", "0.9", "0.99")],
-            color="tab:blue",
-        )
-        ax.axhline(labels["eps"], color="tab:red", ls="--", label=f"eps = {labels['eps']:.3g}")
-        ax.set_yscale("symlog", linthresh=1e-2)
-        ax.legend(fontsize=8)
-    ax.set_title("u at t = 0 (never labelled) and after")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

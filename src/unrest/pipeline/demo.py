@@ -22,12 +22,11 @@ import numpy as np
 from unrest.config import Method, resolve_fit_config
 from unrest.data.io import save_dataset
 from unrest.evaluation.evaluate import ExpertPolicy, ResultsFile, evaluate_files, run_policy
+from unrest.evaluation.figures.dataset import plot_label_episodes, run_labels
 from unrest.evaluation.jobs import PolicyRecipe, Setting, freeze
-from unrest.evaluation.plots import plot_uncertainty_episode
 from unrest.files import atomic_write_bytes, atomic_write_json
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
-from unrest.runs import load_labels
 
 METHODS: tuple[Method, ...] = ("unrest", "dt", "bc")
 
@@ -143,11 +142,15 @@ def run_demo(
             + "\n"
         ).encode(),
     )
-    labels = load_labels(out / "runs" / "unrest")
+    labels, eps = run_labels(out / "runs" / "unrest")
     revealed = np.concatenate(
         [ep.infos.get("revealed", np.zeros(len(ep), bool)) for ep in dataset.episodes]
     )
-    plot_uncertainty_episode(
-        labels, out / "uncertainty_episode.png", revealed=revealed if revealed.any() else None
+    plot_label_episodes(
+        labels,
+        eps,
+        out / "uncertainty_episode.png",
+        n_episodes=1,
+        revealed=revealed if revealed.any() else None,
     )
     return table + f"\n\nresults: {out / 'results.md'}\nplot: {out / 'uncertainty_episode.png'}"
