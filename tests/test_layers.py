@@ -1,0 +1,225 @@
+"""The package's import direction: every module imports alone, none imports a higher layer, and
+no modules import each other in a circle.
+
+data <- models <- uncertainty (baselines beside it) <- runs <- planning <- evaluation <-
+pipeline <- cli, on a ground floor (version, files, config, the policy protocols and the one
+rollout loop) and the engine, which imports no stage; the envs stand apart, and nothing imports
+the package root.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import unrest
+
+SRC = Path(unrest.__file__).resolve().parents[1]
+
+# Module prefix -> layer: a module may import a lower layer, or its own group (the longest
+# prefix that names it), and nothing else; two groups of one layer do not import each other.
+LAYERS: dict[str, int] = {
+    "unrest._version": 0,
+    "unrest.files": 0,
+    "unrest.config": 0,
+    "unrest.rollout": 0,  # the Policy / BatchPolicy protocols and the one rollout loop
+    "unrest.engine": 1,  # training loop, checkpoints, inference guard: no stage
+    "unrest.data": 2,
+    "unrest.models": 3,
+    "unrest.uncertainty": 4,
+    "unrest.baselines": 4,  # beside uncertainty: neither imports the other
+    "unrest.runs": 5,
+    "unrest.planning": 6,
+    "unrest.evaluation": 7,
+    "unrest.pipeline": 8,
+    "unrest.cli": 9,
+}
+ROOT_LAYER = 10  # the package root (``unrest.load_planner``): nothing imports it
+
+# The envs stand apart: they import the ground floor only, and only the evaluation and the
+# layers above it (which roll policies out in them) import the envs.
+APART = "unrest.envs"
+APART_IMPORTED_FROM = LAYERS["unrest.evaluation"]
+
+# Optional extras: a module that needs one at import time is skipped where it is not
+# installed; only the town (the ``town`` extra, SUMO) does (Ray and hnswlib load lazily).
+OPTIONAL = {"libsumo", "sumo", "sumolib", "ray", "hnswlib"}
+OPTIONAL_ONLY_IN = "unrest.envs.town"
+
+# (importer, imported) pairs allowed against the table, each with its reason. Keep it empty.
+EXCEPTIONS: dict[tuple[str, str], str] = {}
+
+
+def modules() -> dict[str, Path]:
+    """Every module under src/unrest by dotted name (a package by its ``__init__``)."""
+    out = {}
+    for path in sorted((SRC / "unrest").rglob("*.py")):
+        parts = path.relative_to(SRC).with_suffix("").parts
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        out[name] = path
+    return out
+
+
+def group(name: str) -> str:
+    """The longest prefix of the table (or the envs, or the root) that names ``name``."""
+    if name == APART or name.startswith(APART + "."):
+        return APART
+    best = max(
+        (p for p in LAYERS if name == p or name.startswith(p + ".")), key=len, default="unrest"
+    )
+    return best
+
+
+def layer(name: str) -> int:
+    g = group(name)
+    return ROOT_LAYER if g == "unrest" else -1 if g == APART else LAYERS[g]
+
+
+def _is_type_checking(node: ast.If) -> bool:
+    test = node.test
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
+
+
+def imported(name: str, path: Path, known: set[str], type_checking: bool = True) -> set[str]:
+    """The unrest modules ``path`` imports anywhere (lazy imports included; those under ``if
+    TYPE_CHECKING:`` unless ``type_checking`` is False): for ``from a import b`` the module
+    ``a.b`` when it is one, else ``a``."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found: set[str] = set()
+
+    def visit(node: ast.AST) -> None:
+        if isinstance(node, ast.If) and not type_checking and _is_type_checking(node):
+            for child in node.orelse:
+                visit(child)
+            return
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                base = f"{anchor}.{base}" if base else anchor
+            for alias in node.names:
+                full = f"{base}.{alias.name}"
+                found.add(full if full in known else base)
+        for child in ast.iter_child_nodes(node):
+            visit(child)
+
+    visit(ast.parse(path.read_text()))
+    return {m for m in found if m == "unrest" or m.startswith("unrest.")}
+
+
+def test_no_module_imports_a_higher_layer() -> None:
+    mods = modules()
+    known = set(mods)
+    problems = []
+    for name, path in mods.items():
+        mine = group(name)
+        for target in sorted(imported(name, path, known)):
+            theirs = group(target)
+            if theirs == mine or (name, target) in EXCEPTIONS:
+                continue
+            if mine == APART:
+                ok = layer(target) == 0
+            elif theirs == APART:
+                ok = layer(name) >= APART_IMPORTED_FROM
+            else:
+                ok = layer(target) < layer(name)
+            if not ok:
+                problems.append(f"{name} ({mine}) imports {target} ({theirs})")
+    assert not problems, "imports against the layer table:\n" + "\n".join(problems)
+
+
+def test_every_module_is_in_the_table() -> None:
+    unknown = [n for n in modules() if n != "unrest" and group(n) == "unrest"]
+    assert not unknown, f"modules with no layer (add them to LAYERS): {unknown}"
+
+
+def test_exceptions_are_still_needed() -> None:
+    mods = modules()
+    used = {(n, t) for n, p in mods.items() for t in imported(n, p, set(mods))}
+    assert not set(EXCEPTIONS) - used, "an exception no module needs any more: remove it"
+
+
+def test_no_circle_of_imports() -> None:
+    """No module reaches itself through the imports of others (lazy imports count: a function
+    that imports its caller's module is a circle in the design; type-only imports do not)."""
+    mods = modules()
+    known = set(mods)
+    graph = {n: imported(n, p, known, type_checking=False) & known for n, p in mods.items()}
+    circles = []
+    # Tarjan's strongly connected components; a component of two or more modules is a circle.
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+
+    def connect(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph[v]:
+            if w not in index:
+                connect(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                circles.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            connect(v)
+    assert not circles, f"import circles: {circles}"
+
+
+_IMPORT_EACH = r"""
+import importlib, json, sys, traceback
+optional = set(json.loads(sys.argv[2]))
+result = {}
+for name in json.loads(sys.argv[1]):
+    for key in [k for k in sys.modules if k == "unrest" or k.startswith("unrest.")]:
+        del sys.modules[key]
+    try:
+        importlib.import_module(name)
+        result[name] = "ok"
+    except ModuleNotFoundError as e:
+        result[name] = "optional" if (e.name or "").split(".")[0] in optional else (
+            traceback.format_exc(limit=-3))
+    except Exception:
+        result[name] = traceback.format_exc(limit=-3)
+print(json.dumps(result))
+"""
+
+
+def test_every_module_imports_alone() -> None:
+    """Each module imported first, with no unrest module loaded before it (one fresh
+    interpreter; the third-party packages stay loaded between modules, unrest's do not)."""
+    names = sorted(modules())
+    done = subprocess.run(
+        [sys.executable, "-c", _IMPORT_EACH, json.dumps(names), json.dumps(sorted(OPTIONAL))],
+        capture_output=True,
+        text=True,
+        check=True,
+        env={**os.environ, "PYTHONPATH": str(SRC), "MPLBACKEND": "Agg"},
+        timeout=300,
+    )
+    result = json.loads(done.stdout.splitlines()[-1])
+    failed = {n: r for n, r in result.items() if r not in ("ok", "optional")}
+    assert not failed, "\n\n".join(f"{n}:\n{r}" for n, r in failed.items())
+    skipped = [n for n, r in result.items() if r == "optional"]
+    assert all(n.startswith(OPTIONAL_ONLY_IN) for n in skipped), skipped
