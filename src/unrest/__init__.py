@@ -2,13 +2,9 @@
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
 from typing import TYPE_CHECKING, Any
 
-try:
-    __version__ = version("unrest")
-except PackageNotFoundError:  # running from a source tree without an install
-    __version__ = "0.0.0+unknown"
+from unrest._version import __version__
 
 if TYPE_CHECKING:
     from unrest.planning.planner import Planner
@@ -16,7 +12,7 @@ if TYPE_CHECKING:
 
 def load_planner(run_dir: str, device: str = "cpu", **overrides: Any) -> Planner:
     """Load the planner of a fitted run directory (UNREST, DT or BC alike)."""
-    from unrest.planning.planner import load_planner as _load_planner
+    from unrest.planning.load import load_planner as _load_planner
 
     return _load_planner(run_dir, device=device, **overrides)
 

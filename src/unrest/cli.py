@@ -34,7 +34,7 @@ CONFIG_EPILOG = "Configuration keys for --set KEY=VALUE and --config FILE:\n\n" 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from unrest.data.episode import DataError
     from unrest.engine.checkpoint import CheckpointError
-    from unrest.pipeline.fit import RunDirError
+    from unrest.runs import RunDirError
 
     return (ConfigError, DataError, CheckpointError, RunDirError, FileNotFoundError, KeyError)
 
@@ -195,7 +195,8 @@ def _fit_stages(
     quiet: bool,
 ) -> None:
     from unrest.data.io import load_dataset
-    from unrest.pipeline.fit import STAGES, prepare_run, run_stage
+    from unrest.pipeline.fit import prepare_run, run_stage
+    from unrest.runs import STAGES
 
     cfg = _resolve(method, preset, config, assignments, seed, device, steps)
     dataset = load_dataset(data)
@@ -336,8 +337,9 @@ def evaluate(
 ) -> None:
     """Evaluate a fitted run (or the env's expert) and write per-episode results."""
     from unrest.config import deep_update, parse_assignment
-    from unrest.evaluation.evaluate import ExpertPolicy, PolicyRecipe, run_policy
+    from unrest.evaluation.evaluate import ExpertPolicy, run_policy
     from unrest.evaluation.evaluate import evaluate as run_evaluation
+    from unrest.evaluation.jobs import PolicyRecipe
 
     if policy == "expert":
         recipe: PolicyRecipe = ExpertPolicy()
@@ -600,9 +602,9 @@ def diagnose(
     flags (leave-one-out on the run's own data) and, with --env, the global-return bins the
     planner feeds against those it realises. `unrest report RUN` draws the figure again."""
     from unrest.data.io import load_dataset
-    from unrest.engine.checkpoint import atomic_write_json
     from unrest.evaluation.diagnose import diagnose as run_diagnose
-    from unrest.evaluation.diagnose import plot_diagnostics
+    from unrest.evaluation.figures.diagnostics import plot_diagnostics
+    from unrest.files import atomic_write_json
 
     if not (run / "run.json").is_file():
         raise ConfigError(f"{run} is not a fitted run directory (no run.json)")

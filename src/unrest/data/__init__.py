@@ -1,13 +1,15 @@
 """Offline datasets: episodes, their readers and writers, and collecting them from an env."""
 
-from unrest.data.collect import (
+from unrest.data.collect import collect_episodes, policy_seed
+from unrest.data.episode import (
+    ActionSpec,
+    DataError,
+    Episode,
+    EpisodeDataset,
+    NormStats,
     action_spec_from_space,
-    collect_episodes,
-    policy_seed,
-    rollout,
     space_from_action_spec,
 )
-from unrest.data.episode import ActionSpec, DataError, Episode, EpisodeDataset, NormStats
 from unrest.data.io import DatasetNotFoundError, describe_dataset, load_dataset, save_dataset
 from unrest.data.minari_io import minari_root
 from unrest.data.validation import validate_dataset
@@ -25,7 +27,6 @@ __all__ = [
     "load_dataset",
     "minari_root",
     "policy_seed",
-    "rollout",
     "save_dataset",
     "space_from_action_spec",
     "validate_dataset",

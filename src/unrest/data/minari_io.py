@@ -25,8 +25,13 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from unrest.data.collect import action_spec_from_space, space_from_action_spec
-from unrest.data.episode import ActionSpec, DataError, EpisodeDataset
+from unrest.data.episode import (
+    ActionSpec,
+    DataError,
+    EpisodeDataset,
+    action_spec_from_space,
+    space_from_action_spec,
+)
 from unrest.data.validation import (
     NUMERIC_KINDS,
     Flat,

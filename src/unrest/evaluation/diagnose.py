@@ -18,8 +18,8 @@ Each section answers one way an UNREST run can fail while every loss looks fine:
   the return actually realised from there, the share of steps whose fed bin holds < 1% of the
   training steps, the share of steps on the dummy token, and the spans asked for.
 
-The JSON holds every number; :func:`plot_diagnostics` draws them (``unrest report`` finds the
-file in the run directory).
+The JSON holds every number; ``unrest.evaluation.figures.diagnostics.plot_diagnostics`` draws
+them (``unrest report`` finds the file in the run directory).
 """
 
 from __future__ import annotations
@@ -30,24 +30,27 @@ from typing import Any
 import numpy as np
 import torch
 
-from unrest.config import FitConfig, from_dict
+from unrest.config import FitConfig
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, gather, pack, timestep_quantiles, window_index
-from unrest.engine.checkpoint import read_json
-from unrest.engine.trainer import inference, resolve_device
-from unrest.evaluation.evaluate import make_envs, rollout
+from unrest.engine.inference import inference, resolve_device
+from unrest.evaluation.jobs import make_envs
 from unrest.models.decision import DecisionTransformer
-from unrest.pipeline.fit import (
+from unrest.planning import load_batch_planner
+from unrest.rollout import Step, lockstep
+from unrest.runs import (
     RunDirError,
     global_condition,
+    is_finished,
     load_decision_model,
     load_return_model,
     read_data_document,
-    segment_dataset,
+    run_config,
+    run_eps,
 )
-from unrest.planning.planner import load_batch_planner
 from unrest.uncertainty.estimate import label_uncertainty
 from unrest.uncertainty.predictors import leave_one_out_flags, load_predictor
+from unrest.uncertainty.segment import segment_dataset
 
 RARE_BIN = 0.01  # a one-hot bin holding less than this share of training steps is "rare"
 TIMESTEP_BINS = 40
@@ -63,8 +66,8 @@ def relabel(run: Path, config: FitConfig, packed: PackedDataset) -> dict[str, np
     ).u
     labelled = packed.timestep > 0
     u = np.where(labelled, raw, 0.0)
-    eps = float(read_json(run / "uncertainty" / "done.json")["eps"])
-    return {"u_raw": raw, "u": u, **segment_dataset(packed, u, eps, config)}
+    eps = run_eps(run)
+    return {"u_raw": raw, "u": u, **segment_dataset(packed, u, eps, config.segmentation)}
 
 
 def _per_span_quantiles(span: np.ndarray, values: np.ndarray, q: float, horizon: int) -> np.ndarray:
@@ -171,35 +174,34 @@ def rollout_conditions(
         if "without dummy tokens" not in str(e):
             raise
         planner, guided = load_batch_planner(run, n_envs=min(episodes, 8), guided=False), False
-    steps: dict[int, list[dict[str, Any]]] = {}
+    steps: dict[int, list[Step]] = {}
     envs = make_envs(env_id, planner.n, env_kwargs)
     try:
-        rollout(
+        lockstep(
             envs,
             planner,
             range(episodes),
             seed,
-            lambda row: None,
-            on_step=lambda ep, step: steps.setdefault(ep, []).append(step),
+            lambda step: steps.setdefault(step.episode, []).append(step),
         )
     finally:
         for env in envs:
             env.close()
-    config = from_dict(FitConfig, read_json(run / "run.json")["config"])
+    config = run_config(run)
     spec = planner.policy.spec
     fed, realised, dummy, spans, t_all = [], [], [], [], []
     for ep_steps in steps.values():
-        rewards = np.array([s["reward"] for s in ep_steps])
+        rewards = np.array([s.reward for s in ep_steps])
         if config.policy.global_return == "window":
             c = np.concatenate([[0.0], np.cumsum(rewards)])
             t = np.arange(len(rewards))
             actual = c[np.minimum(t + config.policy.global_return_window, len(rewards))] - c[t]
         else:
             actual = np.cumsum(rewards[::-1])[::-1]
-        fed.append([s["global_condition"] for s in ep_steps])
+        fed.append([s.policy_info["global_condition"] for s in ep_steps])
         realised.append(actual)
-        dummy.append([bool(s["uncertain"]) for s in ep_steps])
-        spans.append([int(s["h"]) for s in ep_steps])
+        dummy.append([bool(s.policy_info["uncertain"]) for s in ep_steps])
+        spans.append([int(s.policy_info["h"]) for s in ep_steps])
         t_all.append(np.arange(len(ep_steps)))
     fed_bins = one_hot_bins(spec, np.concatenate(fed))
     real_bins = one_hot_bins(spec, np.concatenate(realised))
@@ -239,7 +241,7 @@ def diagnose(
     windows: int = 2000,
 ) -> dict[str, Any]:
     run = Path(run)
-    config = from_dict(FitConfig, read_json(run / "run.json")["config"])
+    config = run_config(run)
     data_doc, norm, _ = read_data_document(run)
     packed = pack(dataset, norm)
     policy = load_decision_model(run / "policy", "policy", torch.device("cpu"))
@@ -254,7 +256,7 @@ def diagnose(
     if config.method == "unrest":
         labels = relabel(run, config, packed)
         spans, returns = labels["span"].astype(np.int64), labels["truncated_return"]
-        eps = float(read_json(run / "uncertainty" / "done.json")["eps"])
+        eps = run_eps(run)
         first = packed.timestep == 0
         report["labels"] = {
             "eps": eps,
@@ -273,7 +275,7 @@ def diagnose(
                 str(q): float(np.quantile(labels["u"][~first], q)) for q in (0.5, 0.9, 0.95, 0.99)
             },
         }
-        if config.planner.guided and (run / "predictor" / "done.json").is_file():
+        if config.planner.guided and is_finished(run, "predictor"):
             predictor = load_predictor(run / "predictor")
             flags = (
                 leave_one_out_flags(predictor, packed.states, np.arange(packed.n_steps))
@@ -308,77 +310,3 @@ def diagnose(
                 run, env_id, env_kwargs, episodes, seed, train_bins
             )
     return report
-
-
-def plot_diagnostics(report: dict[str, Any], path: Path) -> Path:
-    """Four panels: condition sensitivity; uncertain share per timestep (labels, predictor,
-    rollouts); fed against realised one-hot bins; u at t = 0 against eps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8), layout="constrained")
-    fig.suptitle(
-        f"Diagnostics of {Path(report['run']).name} ({report['method']}) on {report['data']}"
-    )
-    ax = axes[0, 0]
-    sens = report.get("condition_sensitivity", {})
-    ax.bar(list(sens), list(sens.values()), color="tab:blue")
-    ax.set_ylabel("action change, 10th -> 90th percentile (action std / TV)")
-    ax.set_title("Does the policy read its conditions?")
-    ax = axes[0, 1]
-    curves = [
-        (
-            "labels: in uncertain parts",
-            report.get("labels", {}).get("in_uncertain_part_by_timestep"),
-        ),
-        ("predictor: flagged", report.get("flagging", {}).get("flagged_by_timestep")),
-        ("rollouts: dummy token", report.get("rollouts", {}).get("dummy_by_timestep")),
-    ]
-    for label, curve in curves:
-        if curve:
-            ax.plot(curve["timestep"], curve["share"], marker=".", label=label)
-    ax.set_xlabel("timestep")
-    ax.set_ylabel("share of steps")
-    ax.set_title("Uncertain at training and at test time")
-    if any(c for _, c in curves):
-        ax.legend(fontsize=8)
-    ax = axes[1, 0]
-    roll = report.get("rollouts")
-    if roll:
-        ax.scatter(roll["realised_bin"], roll["fed_bin"], s=6, alpha=0.3, color="tab:orange")
-        share = np.asarray(report["global_return_bins"]["training_share"])
-        ax2 = ax.twinx()
-        ax2.bar(np.arange(share.size), share, color="tab:gray", alpha=0.3)
-        ax.set_xlim(-0.5, share.size - 0.5)
-        ax.set_ylim(-0.5, share.size - 0.5)
-        ax2.set_ylabel("training share of the bin")
-        ax.set_title(
-            f"One-hot: fed vs realised bin ({100 * roll['share_fed_in_rare_bins']:.0f}% "
-            f"fed in bins < {100 * RARE_BIN:g}% of training)"
-        )
-    else:
-        ax.set_title("One-hot: no rollouts (pass --env)")
-    ax.set_xlabel("bin of the realised return")
-    ax.set_ylabel("bin fed")
-    ax = axes[1, 1]
-    labels = report.get("labels")
-    if labels:
-        q = labels["u_at_t0"]["quantiles"]
-        ax.bar(
-            ["t=0 q10", "t=0 q50", "t=0 q90"], [q["0.1"], q["0.5"], q["0.9"]], color="tab:purple"
-        )
-        ax.bar(
-            ["t>0 q50", "t>0 q90", "t>0 q99"],
-            [labels["u_labelled_quantiles"][k] for k in ("0.5", "0.9", "0.99")],
-            color="tab:blue",
-        )
-        ax.axhline(labels["eps"], color="tab:red", ls="--", label=f"eps = {labels['eps']:.3g}")
-        ax.set_yscale("symlog", linthresh=1e-2)
-        ax.legend(fontsize=8)
-    ax.set_title("u at t = 0 (never labelled) and after")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

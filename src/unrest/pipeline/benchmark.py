@@ -31,22 +31,21 @@ from typing import Any
 import numpy as np
 import torch
 
-import unrest
+from unrest._version import __version__
 from unrest.config import TRAINED_MODELS, ConfigError, FitConfig, Method, resolve_fit_config
 from unrest.data.io import load_dataset, save_dataset
-from unrest.engine.checkpoint import atomic_write_bytes, atomic_write_json
 from unrest.evaluation.evaluate import (
     ExpertPolicy,
-    PolicyRecipe,
     ResultsFile,
-    Setting,
     evaluate_files,
     finished_episodes,
-    freeze,
     run_policy,
 )
+from unrest.evaluation.jobs import PolicyRecipe, Setting, freeze
+from unrest.files import atomic_write_bytes, atomic_write_json
 from unrest.pipeline.collect import expert_dataset
-from unrest.pipeline.fit import STAGES, fit, stage_config
+from unrest.pipeline.fit import fit
+from unrest.runs import STAGES, is_finished, stage_config
 from unrest.threads import available_cores
 
 TOWN_ENV = "unrest/Town-v0"
@@ -216,7 +215,7 @@ def record_suite(out: Path, suite: Suite, seeds: Sequence[int]) -> None:
     record = {
         **described,
         "seeds": list(seeds),
-        "package_version": unrest.__version__,
+        "package_version": __version__,
         "torch_version": torch.__version__,
         "machine": {
             "platform": platform.platform(),
@@ -237,7 +236,7 @@ def reuse_stages(base_run: Path, run: Path, base: FitConfig, config: FitConfig) 
     """Copy the base run's finished stages whose configuration this run shares."""
     for stage in STAGES[config.method]:
         src = base_run / stage
-        if (run / stage).exists() or not (src / "done.json").is_file():
+        if (run / stage).exists() or not is_finished(base_run, stage):
             continue
         # A stage's configuration covers the stages it depends on, so equality is enough.
         if stage_config(base, stage) == stage_config(config, stage):

@@ -22,14 +22,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from unrest.engine.checkpoint import (
-    CheckpointError,
-    load_tensors,
-    read_json,
-    save_tensors,
-)
-from unrest.engine.checkpoint import atomic_write_json as write_json
-from unrest.engine.trainer import inference
+from unrest.engine.checkpoint import CheckpointError, load_tensors, save_tensors
+from unrest.engine.inference import inference
+from unrest.files import atomic_write_json as write_json
+from unrest.files import read_json
 from unrest.uncertainty.knn import HNSWIndex, IVFIndex, KnnBackend, build_index, resolve_backend
 
 
