@@ -1,7 +1,7 @@
 """Synthetic state sets for the nearest-neighbour benchmark.
 
 ``uniform``: i.i.d. uniform points, the hardest case for any index (no structure at all).
-``driving``: a Gaussian mixture shaped like driving states (DESIGN 8): a few dozen modes
+``driving``: a Gaussian mixture shaped like driving states (docs/method.md §8): a few dozen modes
 (situations: cruising, following, stopping at a light...), each spread along a handful of
 directions (speeds, gaps and the smooth curve of the next waypoints move together), plus
 "absent object" dimensions pinned at their default maximum in part of the modes, then

@@ -87,7 +87,7 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class ReturnModelConfig:
-    """Return transformers A (without s_t) and S (with s_t), DESIGN 1."""
+    """Return transformers A (without s_t) and S (with s_t), docs/method.md §1."""
 
     gpt: GPTConfig = option(GPTConfig(), "trunk of both return transformers")
     train: TrainConfig = option(TrainConfig(), "optimisation of both ensembles")
@@ -111,7 +111,7 @@ class ReturnModelConfig:
 
 @dataclass(frozen=True)
 class SegmentationConfig:
-    """Uncertainty threshold and segmentation, DESIGN 2."""
+    """Uncertainty threshold and segmentation, docs/method.md §2."""
 
     mode: Literal["uncertainty", "fixed"] = option(
         "uncertainty",
@@ -130,13 +130,13 @@ class SegmentationConfig:
     kl: Literal["correct", "authors"] = option(
         "correct",
         "u_t formula: the correct Gaussian KL, or the authors' form (variances where standard "
-        "deviations belong, DESIGN 7)",
+        "deviations belong, docs/method.md §6)",
     )
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """The decision transformer, DESIGN 3 (and the DT / BC baselines on the same trunk)."""
+    """The decision transformer, docs/method.md §3 (and the DT / BC baselines on the same trunk)."""
 
     gpt: GPTConfig = option(GPTConfig(), "trunk of the policy")
     train: TrainConfig = option(TrainConfig(n_ref=200.0), "optimisation of the policy")
@@ -174,7 +174,7 @@ class PolicyConfig:
 
 @dataclass(frozen=True)
 class TruncatedReturnConfig:
-    """The truncated-return predictor R^h_phi(tau, h, s, eta), DESIGN 4."""
+    """The truncated-return predictor R^h_phi(tau, h, s, eta), docs/method.md §4."""
 
     gpt: GPTConfig = option(GPTConfig(), "trunk of the truncated-return predictor")
     train: TrainConfig = option(TrainConfig(), "optimisation of the predictor")
@@ -190,7 +190,7 @@ class TruncatedReturnConfig:
 
 @dataclass(frozen=True)
 class PredictorConfig:
-    """The test-time uncertainty predictor u_psi(s), DESIGN 4."""
+    """The test-time uncertainty predictor u_psi(s), docs/method.md §4."""
 
     kind: Literal["kdtree", "network", "heuristic"] = option(
         "kdtree", "'kdtree' (paper), 'network' (a classifier) or 'heuristic' (state dimensions)"

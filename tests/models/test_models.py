@@ -101,7 +101,7 @@ def test_mixture_moments_match_sampling() -> None:
     )
     torch.testing.assert_close(mu, samples.mean(0), atol=0.02, rtol=0)
     torch.testing.assert_close(v, samples.var(0), atol=0, rtol=0.02)
-    # and the closed form of DESIGN 1
+    # and the closed form of docs/method.md §1
     torch.testing.assert_close(v, (var + mean**2).mean(0) - mu**2)
     # one member: the member itself
     mu1, v1 = mixture_moments(mean[:1], var[:1])

@@ -1,4 +1,4 @@
-"""Segmentation into certain / uncertain parts, against a loop written from DESIGN 2."""
+"""Segmentation into certain / uncertain parts, against a loop written from docs/method.md §2."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from unrest.uncertainty.segment import (
 def reference_segmentation(
     u: list[float], rewards: list[float], eps: float, c: int, horizon: int
 ) -> tuple[list[bool], list[bool], list[int], list[float]]:
-    """DESIGN 2, step by step.
+    """docs/method.md §2, step by step.
 
     Scan forward. An uncertain part opens at an uncertain step (u_t > eps) and closes after
     c - 1 consecutive certain steps (which belong to it). A certain part starts at a certain

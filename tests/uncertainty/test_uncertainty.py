@@ -141,7 +141,7 @@ def test_batched_labels_equal_the_loop_for_other_trunks(
 
 
 def test_labels_use_eval_mode(box_dataset: EpisodeDataset) -> None:
-    """The authors' GPT switched dropout back on during estimation (DESIGN 7); ours does not."""
+    """The authors' GPT switched dropout on during estimation (docs/method.md §6); ours does not."""
     packed = pack(box_dataset)
     model_a, model_s = return_models(3, 2, context=4, dropout=0.5)
     model_a.train()

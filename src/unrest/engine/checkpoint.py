@@ -7,7 +7,7 @@ interrupted write leaves the previous file intact and never a torn one.
 
 Deviation note: the authors' checkpoints pickle model classes and the whole raw dataset, so
 loading one runs code and needs their source tree (github.com/Emiyalzn/CoRL24-UNREST,
-DESIGN 7). Ours hold tensors and JSON only, and a pickle where weights belong is refused.
+docs/method.md §6). Ours hold tensors and JSON only, and a pickle where weights belong is refused.
 """
 
 from __future__ import annotations

@@ -25,7 +25,7 @@ def inference(module: nn.Module) -> Iterator[None]:
     """Eval mode and no autograd for the duration; the previous mode is restored after.
 
     The authors' GPT forward switched itself back to training mode, so their uncertainty was
-    estimated with dropout on (DESIGN 7); every inference here goes through this guard.
+    estimated with dropout on (docs/method.md §6); every inference here goes through this guard.
     """
     was_training = module.training
     if was_training:  # eval() walks every submodule: skip it on the planner's hot path

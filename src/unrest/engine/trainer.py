@@ -61,7 +61,7 @@ def make_optimizer(module: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
 
 
 def warmup_scheduler(opt: torch.optim.Optimizer, warmup: int) -> torch.optim.lr_scheduler.LambdaLR:
-    # The authors compute this warm-up but never apply it when lr decay is off (DESIGN 7);
+    # The authors compute this warm-up but never apply it when lr decay is off (docs/method.md §6);
     # here it always drives the optimiser.
     return torch.optim.lr_scheduler.LambdaLR(
         opt, lambda step: min(1.0, (step + 1) / warmup) if warmup > 0 else 1.0

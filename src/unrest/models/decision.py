@@ -1,4 +1,4 @@
-"""The UNREST decision transformer (DESIGN 3) and the DT and BC baselines on the same trunk.
+"""The UNREST decision transformer (docs/method.md §3), and DT and BC on the same trunk.
 
 Tokens per timestep, by ``condition``:
 

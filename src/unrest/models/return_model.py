@@ -1,4 +1,4 @@
-"""Return transformers (DESIGN 1) and the truncated-return predictor (DESIGN 4).
+"""Return transformers (docs/method.md §1) and the truncated-return predictor (docs/method.md §4).
 
 One class serves all three. Tokens are ``[start, s_1, a_1, s_2, a_2, ..., s_T]``; the
 learned start token stands in for the empty history at t = 1. A return transformer reads R_t

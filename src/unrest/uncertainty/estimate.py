@@ -1,9 +1,9 @@
-"""u_t for every step of a dataset, in batched forward passes (DESIGN 2).
+"""u_t for every step of a dataset, in batched forward passes (docs/method.md §2).
 
 Every step t is read from a window of up to ``context`` steps that ends at t, at the position
 holding t: a causal model there has seen exactly (s_<t, a_<t) for model A and also s_t for
 model S. All windows go through the ensembles in large batches; the authors' code instead ran
-one timestep at a time with batch size 1 (github.com/Emiyalzn/CoRL24-UNREST, DESIGN 2).
+one timestep at a time with batch size 1 (github.com/Emiyalzn/CoRL24-UNREST, docs/method.md §2).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""KL divergence between Gaussians: the correct form and the authors' form (DESIGN 2, 7)."""
+"""KL between Gaussians: the correct form and the authors' form (docs/method.md §2, §6)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Test-time uncertainty predictors u_psi(s) (DESIGN 4, App. F.5).
+"""Test-time uncertainty predictors u_psi(s) (docs/method.md §4, App. F.5).
 
 Each maps normalised states ``[B, obs_dim]`` to a score and a certain/uncertain decision:
 

@@ -1,4 +1,4 @@
-"""Segmentation into certain and uncertain parts, and the labels (h_t, R^h_t), DESIGN 2.
+"""Segmentation into certain and uncertain parts, and the labels (h_t, R^h_t), docs/method.md §2.
 
 A certain part starts at a certain step and runs until the next uncertain step. An uncertain
 part starts at an uncertain step and ends only after c - 1 consecutive certain steps, so it is

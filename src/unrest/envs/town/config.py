@@ -124,7 +124,7 @@ class TaskConfig:
     curve_lat_accel: float = 2.0  # m/s^2, v_desired in curves
 
 
-# Observation layout (DESIGN 8): name, unit, default when the object is absent.
+# Observation layout (docs/method.md §8): name, unit, default when the object is absent.
 #  0     ego speed.
 #  1-2   leader: the nearest vehicle whose box overlaps the corridor the ego sweeps along its
 #        route; bumper-to-bumper gap along the route, and its speed along the route minus the
@@ -169,7 +169,7 @@ OBS_NAMES: tuple[str, ...] = tuple(f[0] for f in OBS_FIELDS)
 OBS_DIM = len(OBS_FIELDS)
 assert OBS_DIM == 37
 
-# CARLA leaderboard 1.0 infraction coefficients (DESIGN 8).
+# CARLA leaderboard 1.0 infraction coefficients (docs/method.md §8).
 PENALTY: dict[str, float] = {
     "collision_pedestrian": 0.50,
     "collision_vehicle": 0.60,
