@@ -111,19 +111,9 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def interval(scores: np.ndarray, seed: int = 0) -> tuple[float, float, float]:
-    """Mean and 95% CI of [seeds, episodes] scores, bootstrapping episodes within each seed
-    (rliable's stratified bootstrap, with seeds as its strata and episodes as its runs)."""
-    from rliable import library as rly
-
-    point, ci = rly.get_interval_estimates(
-        {"m": scores.T}, lambda x: np.array([x.mean()]), reps=2000,
-        random_state=np.random.RandomState(seed),
-    )  # fmt: skip
-    return float(point["m"][0]), float(ci["m"][0, 0]), float(ci["m"][1, 0])
-
-
 def write_table(out: Path, task: str) -> None:
+    from unrest.evaluation.statistics import interval
+
     rows_by_label: dict[str, dict[str, Any]] = {}
     task_dir = out / task
     for label_dir in sorted(p for p in task_dir.iterdir() if p.is_dir() and p.name != "data"):
@@ -136,8 +126,9 @@ def write_table(out: Path, task: str) -> None:
         for metric in METRICS:
             scores = np.array(
                 [[float(r.get(metric) or 0.0) for r in rows[:n]] for rows in per_seed]
-            )  # [seeds, episodes]
-            entry[metric] = dict(zip(("mean", "low", "high"), interval(scores), strict=True))
+            ).T  # [episodes, seeds]
+            estimate = interval(scores)
+            entry[metric] = {"mean": estimate.mean, "low": estimate.low, "high": estimate.high}
         rows_by_label[label_dir.name] = entry
     lines = [
         f"# {task}: {TASKS[task]['env']}",

@@ -37,7 +37,7 @@ def rows_for(entry: str, scores: dict[int, list[float]]) -> list[dict[str, objec
     ]  # fmt: skip
 
 
-def test_tables_average_episodes_per_seed_then_report_mean_and_std_over_seeds(
+def test_tables_report_the_mean_and_its_bootstrap_interval_over_seeds_and_episodes(
     tmp_path: Path,
 ) -> None:
     suite = replace(SUITES["smoke"], scenarios=SUITES["smoke"].scenarios[:1])
@@ -45,11 +45,16 @@ def test_tables_average_episodes_per_seed_then_report_mean_and_std_over_seeds(
     rows.append({"entry": "UNREST", "scenario": "train_town", "train_seed": 2, "failed": True})
     text = markdown_table(suite, rows, ["UNREST", EXPERT, "DT"])
     unrest_line = next(line for line in text.splitlines() if line.startswith("| UNREST"))
-    # per-seed means 60 and 100 -> 80 +- 20; success 50% and 100% -> 75 +- 25
-    assert "80.00 +- 20.00" in unrest_line and "75.00 +- 25.00" in unrest_line
+    # Seed 2's failed episode drops out, so each seed keeps its first two episodes: mean 80,
+    # and the bootstrap interval lies inside the range of the per-seed resamples.
+    cells = unrest_line.split(" | ")
+    assert cells[1].startswith("80.00 [") and cells[2].startswith("75.00 [")
+    low, high = (float(x) for x in cells[1][len("80.00 [") : -1].split(", "))
+    assert 60.0 <= low < 80.0 < high <= 100.0
     assert "| DT | - |" in text
     tables = write_tables(suite, rows, tmp_path)
     assert EXPERT in tables["main"].splitlines()[-1]
+    assert (tmp_path / "table_paired.md").read_text() == tables["paired"]
     assert (tmp_path / "table_ablation.md").is_file()
     sensitivity = json.loads((tmp_path / "sensitivity.json").read_text())
     assert {

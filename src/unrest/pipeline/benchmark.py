@@ -6,7 +6,8 @@ evaluate each on the training-town scenario and on the new-town scenario with th
 and seeds, and write
 
 * ``table_main.md`` (paper Table 1 layout, the autopilot expert last), ``table_ablation.md``,
-  ``table_variants.md``: mean +- std over seeds of the per-seed means;
+  ``table_variants.md``: the mean and its 95% stratified bootstrap CI over seeds x episodes,
+  and ``table_paired.md``: UNREST minus each Table 1 entry on the same seeds and episodes;
 * ``eval/ENTRY/SCENARIO/seed_S.jsonl`` per-episode results, and ``all_episodes.csv``.
 
 Everything resumes: finished fits and episodes are skipped when the command is re-run.
@@ -42,6 +43,7 @@ from unrest.evaluation.evaluate import (
     run_policy,
 )
 from unrest.evaluation.jobs import PolicyRecipe, Setting, freeze
+from unrest.evaluation.statistics import episode_scores, interval, paired_matrix, score_matrix
 from unrest.files import atomic_write_bytes, atomic_write_json
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
@@ -368,15 +370,49 @@ def per_seed_means(rows: list[dict[str, Any]], entry: str, scenario: str, key: s
     return np.array([np.mean(v) * scale for v in seeds.values()])
 
 
+def _scores(rows: list[dict[str, Any]], entry: str, scenario: str, key: str) -> Any:
+    scale = 100.0 if key == "success" else 1.0  # percentages, as the paper's tables
+    return episode_scores(rows, key, scale, entry=entry, scenario=scenario)
+
+
 def markdown_table(suite: Suite, rows: list[dict[str, Any]], names: Sequence[str]) -> str:
+    """Per entry and metric: the mean and its 95% stratified bootstrap CI over seeds x
+    episodes (``unrest.evaluation.statistics``)."""
     header = ["Method"] + [f"{label} ({s.name})" for s in suite.scenarios for _, label in METRICS]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for name in names:
         cells = [name]
         for scenario in suite.scenarios:
             for key, _ in METRICS:
-                values = per_seed_means(rows, name, scenario.name, key)
-                cells.append(f"{values.mean():.2f} +- {values.std():.2f}" if values.size else "-")
+                matrix = score_matrix(_scores(rows, name, scenario.name, key))
+                cells.append(interval(matrix).cell() if matrix.size else "-")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+PAIRED_METRICS = ("driving_score", "success")
+
+
+def paired_table(suite: Suite, rows: list[dict[str, Any]], names: Sequence[str]) -> str:
+    """UNREST minus each other entry on the same (seed, episode): the mean paired difference
+    and its 95% CI; * marks a CI that excludes 0."""
+    header = ["UNREST minus"] + [
+        f"{dict(METRICS)[key]} ({s.name})" for s in suite.scenarios for key in PAIRED_METRICS
+    ]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for name in names:
+        cells = [name]
+        for scenario in suite.scenarios:
+            for key in PAIRED_METRICS:
+                diff = paired_matrix(
+                    _scores(rows, "UNREST", scenario.name, key),
+                    _scores(rows, name, scenario.name, key),
+                )
+                if not diff.size:
+                    cells.append("-")
+                    continue
+                estimate = interval(diff)
+                cells.append(estimate.cell() + (" *" if estimate.excludes_zero else ""))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -417,6 +453,9 @@ def write_tables(suite: Suite, rows: list[dict[str, Any]], out: Path) -> dict[st
         text = markdown_table(suite, rows, names)
         atomic_write_bytes(out / f"table_{table}.md", text.encode())
         tables[table] = text
+    others = [e.name for e in suite.entries if e.table == "main" and e.name != "UNREST"]
+    tables["paired"] = paired_table(suite, rows, [*others, EXPERT])
+    atomic_write_bytes(out / "table_paired.md", tables["paired"].encode())
     keys = sorted({k for r in rows for k, v in r.items() if not isinstance(v, dict | list)})
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=keys, extrasaction="ignore")
