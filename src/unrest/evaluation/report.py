@@ -54,6 +54,7 @@ from unrest.evaluation.figures.dataset import (
     u_distribution_figure,
 )
 from unrest.evaluation.figures.diagnostics import plot_diagnostics
+from unrest.evaluation.figures.profiles import plot_performance_profiles, read_episode_rows
 from unrest.evaluation.figures.rollouts import (
     RolloutTrace,
     choose_frame_steps,
@@ -336,6 +337,18 @@ def build_report(
             notes.append("sensitivity.png: skipped, no sensitivity.json or sensitivity.csv here")
     else:
         attempt("sensitivity", "sensitivity.png", lambda p: plot_sensitivity(sensitivity, p))
+
+    episodes_csv = directory / "all_episodes.csv"
+    if episodes_csv.is_file():
+        episode_rows = read_episode_rows(episodes_csv)
+        entries = list(dict.fromkeys(str(r["entry"]) for r in episode_rows if "entry" in r))
+        attempt(
+            "performance_profiles",
+            "performance_profiles.png",
+            functools.partial(plot_performance_profiles, episode_rows, entries),
+        )
+    elif not (directory / "run.json").is_file():
+        notes.append("performance_profiles.png: skipped, no all_episodes.csv (unrest benchmark)")
 
     lines = ["# Figures", "", f"Written by `unrest report {directory}`.", ""]
     lines += [f"- `{p.name}`" for p in written] or ["- (none)"]
