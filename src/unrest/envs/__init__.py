@@ -68,3 +68,13 @@ def make(env_id: str, **kwargs: Any) -> gym.Env:
     """``gym.make`` after registering our ids: a picklable factory for worker processes."""
     register_all()
     return gym.make(env_id, **kwargs)
+
+
+def envs_per_process(env_id: str) -> int | None:
+    """How many instances of ``env_id`` one process can hold (its class's
+    ``metadata["envs_per_process"]``; the town's libsumo runs one simulation per process), or
+    None when there is no limit or the id is not ours."""
+    if env_id not in _ENVS:
+        return None
+    limit = getattr(_load(_ENVS[env_id][0]), "metadata", {}).get("envs_per_process")
+    return int(limit) if limit is not None else None

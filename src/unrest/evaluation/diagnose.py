@@ -34,6 +34,7 @@ from unrest.config import FitConfig
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, gather, pack, timestep_quantiles, window_index
 from unrest.engine.inference import inference, resolve_device
+from unrest.envs import envs_per_process
 from unrest.evaluation.jobs import make_envs
 from unrest.models.decision import DecisionTransformer
 from unrest.planning import load_batch_planner
@@ -168,12 +169,13 @@ def rollout_conditions(
     """Planner rollouts: which one-hot bin was fed, which one the return realised from there
     fell in, and how often the dummy token was on."""
     guided = True
+    n_envs = min(episodes, 8, envs_per_process(env_id) or 8)
     try:
-        planner = load_batch_planner(run, n_envs=min(episodes, 8))
+        planner = load_batch_planner(run, n_envs=n_envs)
     except RunDirError as e:  # a policy that never saw the dummy token: roll it out unguided
         if "without dummy tokens" not in str(e):
             raise
-        planner, guided = load_batch_planner(run, n_envs=min(episodes, 8), guided=False), False
+        planner, guided = load_batch_planner(run, n_envs=n_envs, guided=False), False
     steps: dict[int, list[Step]] = {}
     envs = make_envs(env_id, planner.n, env_kwargs)
     try:

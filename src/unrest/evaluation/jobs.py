@@ -56,6 +56,8 @@ class Setting:
     seed: int
 
     def build(self, n_envs: int) -> tuple[list[gym.Env], BatchPolicy]:
+        """The envs (at most as many as one process can hold of this env) and the policy."""
+        n_envs = min(n_envs, unrest.envs.envs_per_process(self.env_id) or n_envs)
         envs = make_envs(self.env_id, n_envs, dict(self.env_kwargs))
         return envs, self.policy(self.env_id, envs, self.seed)
 

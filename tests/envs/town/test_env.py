@@ -142,3 +142,18 @@ def test_drivers_notice_the_ego_only_within_their_visibility(make_env) -> None:
             assert ignored == ("ego" if far else "")
             checked += 1
     assert checked > 50, checked
+
+
+def test_the_expert_evaluates_on_the_town_with_the_default_flags(tmp_path) -> None:
+    # The town holds one SUMO simulation per process: the default --n-envs 8 must not trip it.
+    from typer.testing import CliRunner
+
+    from unrest.cli import app
+
+    out = tmp_path / "x.jsonl"
+    result = CliRunner().invoke(
+        app, ["evaluate", "--policy", "expert", "--env", "unrest/Town-v0", "--episodes", "2",
+              "--out", str(out), "--quiet"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert len(out.read_text().splitlines()) == 2

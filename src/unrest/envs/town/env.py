@@ -82,7 +82,8 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         vehicles, pedestrians: background traffic kept in the town.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}  # noqa: RUF012 (gym API)
+    # libsumo runs one simulation per process: evaluation steps one town env per process.
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10, "envs_per_process": 1}  # noqa: RUF012 (gym API)
 
     def __init__(
         self,
