@@ -247,7 +247,14 @@ def diagnose(
     data_doc, norm, _ = read_data_document(run)
     packed = pack(dataset, norm)
     policy = load_decision_model(run / "policy", "policy", torch.device("cpu"))
-    own = len(dataset) == data_doc["n_transitions"] and dataset.name == data_doc["name"]
+    # The run's own data: same size and the same normalisation statistics (names vary with
+    # how a dataset was saved), so its states sit in the predictor and leave-one-out applies.
+    own_norm = dataset.norm_stats()
+    own = (
+        len(dataset) == data_doc["n_transitions"]
+        and np.allclose(own_norm.obs_mean, norm.obs_mean)
+        and np.allclose(own_norm.obs_std, norm.obs_std)
+    )
     report: dict[str, Any] = {
         "run": str(run),
         "method": config.method,
