@@ -20,6 +20,7 @@ Layer: above ``data``, ``models`` and ``uncertainty``, below ``planning``.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 from pathlib import Path
@@ -140,6 +141,28 @@ def stage_config(config: FitConfig, stage: str) -> dict[str, Any]:
 
 def is_finished(run_dir: Path, stage: str) -> bool:
     return (Path(run_dir) / stage / "done.json").is_file()
+
+
+def fingerprint(run_dir: Path) -> str:
+    """A SHA-256 of what a fitted run's policy is made of: run.json, data.json and every file
+    of its stages (weights, labels, tables), checkpoints and stage summaries left out, so that
+    a results file can tell whether it was made by these very weights."""
+    run = Path(run_dir)
+    method = run_config(run).method
+    files = [run / "run.json", run / "data.json"]
+    for stage in STAGES[method]:
+        files += sorted(
+            p
+            for p in (run / stage).rglob("*")
+            if p.is_file()
+            and "checkpoints" not in p.relative_to(run).parts
+            and p.name != "done.json"
+        )
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(path.relative_to(run).as_posix().encode() + b"\0")
+        digest.update(hashlib.sha256(path.read_bytes()).digest())
+    return digest.hexdigest()
 
 
 def require_finished(run_dir: Path, stages: tuple[str, ...]) -> None:

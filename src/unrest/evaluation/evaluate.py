@@ -7,7 +7,8 @@ own lockstep batch, or as Ray tasks (``unrest.evaluation.ray_executor``). Episod
 ``i`` always uses env seed ``seed + i``, whichever slot or worker runs it, so results do not
 depend on N or on the number of workers. Each finished episode is appended to a JSONL file at
 once; re-running the same command skips the episodes already there, and the summary is
-rewritten atomically.
+rewritten atomically. The summary records what made the rows, and a resume under another
+setting is refused (``unrest.evaluation.results``).
 """
 
 from __future__ import annotations
@@ -29,11 +30,17 @@ from unrest.baselines.common import BaselinePolicy
 from unrest.engine.inference import resolve_device
 from unrest.evaluation.jobs import Job, PolicyRecipe, Setting, freeze, run_group
 from unrest.evaluation.ray_executor import run_on_ray
+from unrest.evaluation.results import (
+    MADE_BY,
+    claim,
+    finished_episodes,
+    summary_path,
+)
 from unrest.evaluation.workers import run_in_workers
 from unrest.files import atomic_write_json
 from unrest.planning import BatchPlanner, load_batch_planner
 from unrest.rollout import BatchPolicy, EpisodePolicies, Policy
-from unrest.runs import read_data_document, require_finished, run_config
+from unrest.runs import fingerprint, read_data_document, require_finished, run_config
 
 EXPERT_SEED_OFFSET = 1_000_003
 """The expert of episode ``i`` is seeded ``seed + i + EXPERT_SEED_OFFSET``, apart from the env."""
@@ -68,6 +75,16 @@ class RunPolicy:
             self.run_dir, n_envs=len(envs), device=self.device, **dict(self.overrides)
         )
 
+    def identity(self) -> dict[str, Any]:
+        """What makes this policy's results (the device does not): the run, its weights and
+        the planner settings."""
+        return {
+            "kind": "run",
+            "run": str(self.run_dir),
+            "weights_sha256": fingerprint(self.run_dir),
+            "planner": dict(self.overrides),
+        }
+
 
 def _expert(env_id: str, env: gym.Env, seed: int) -> Policy:
     return unrest.envs.make_expert(env_id, env.unwrapped, seed)
@@ -83,25 +100,20 @@ class ExpertPolicy:
             envs, functools.partial(_expert, env_id), lambda s: s + EXPERT_SEED_OFFSET
         )
 
+    def identity(self) -> dict[str, Any]:
+        return {"kind": "expert"}
+
+
+def recipe_identity(policy: PolicyRecipe) -> dict[str, Any]:
+    """A policy recipe's ``identity()``, else its class (a recipe of the caller's own)."""
+    identity = getattr(policy, "identity", None)
+    if callable(identity):
+        return dict(identity())
+    return {"kind": f"{type(policy).__module__}.{type(policy).__qualname__}"}
+
 
 def run_policy(run_dir: Path, device: str = "cpu", **overrides: Any) -> RunPolicy:
     return RunPolicy(Path(run_dir), device, tuple(sorted(overrides.items())))
-
-
-def finished_episodes(path: Path) -> dict[int, dict[str, Any]]:
-    """Episodes already in a JSONL results file (failed ones included); a torn line is
-    ignored."""
-    done: dict[int, dict[str, Any]] = {}
-    if not path.is_file():
-        return done
-    for line in path.read_text().splitlines():
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        if isinstance(row, dict) and "episode" in row:
-            done[int(row["episode"])] = row
-    return done
 
 
 def summarize(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -204,7 +216,7 @@ def summarize_file(out: Path, episodes: int, header: dict[str, Any]) -> dict[str
     """Summary of the first ``episodes`` episodes of a results file, written beside it."""
     rows = [r for i, r in sorted(finished_episodes(out).items()) if i < episodes]
     summary = {**header, **summarize(rows)}
-    atomic_write_json(out.with_suffix(".summary.json"), summary)
+    atomic_write_json(summary_path(out), summary)
     return summary
 
 
@@ -216,6 +228,22 @@ class ResultsFile:
     episodes: int
     out: Path
     label: tuple[tuple[str, Any], ...] = ()
+
+    def header(self) -> dict[str, Any]:
+        """The summary's head: the env, the seed and the labels of the rows."""
+        return {"env": self.setting.env_id, "seed": self.setting.seed, **dict(self.label)}
+
+    def made_by(self, policy: dict[str, Any]) -> dict[str, Any]:
+        """What makes this file's rows, given its policy's identity (``recipe_identity``)."""
+        setting = self.setting
+        return {
+            "env": setting.env_id,
+            "env_kwargs": dict(setting.env_kwargs),
+            "seed": setting.seed,
+            "label": dict(self.label),
+            "policy": policy,
+            "episodes": self.episodes,
+        }
 
 
 def evaluate_files(
@@ -230,7 +258,16 @@ def evaluate_files(
 ) -> list[dict[str, Any]]:
     """Run the unfinished episodes of every file in one executor (``retry_failed``: the failed
     ones too), then summarise each file (the summary goes beside it); returns the summaries in
-    the order of ``files``."""
+    the order of ``files``. Every file is checked first (``results.claim``): one that is not
+    ours, or holds another setting's rows, is refused before any episode runs."""
+    identities: dict[PolicyRecipe, dict[str, Any]] = {}  # a run's weights are hashed once
+    made_by = []
+    for f in files:
+        policy = f.setting.policy
+        if policy not in identities:
+            identities[policy] = recipe_identity(policy)
+        made_by.append(f.made_by(identities[policy]))
+        claim(f.out, made_by[-1], f.header())
     jobs = [
         job
         for f in files
@@ -245,10 +282,8 @@ def evaluate_files(
         ray_address=ray_address,
     )
     return [
-        summarize_file(
-            f.out, f.episodes, {"env": f.setting.env_id, "seed": f.setting.seed, **dict(f.label)}
-        )
-        for f in files
+        summarize_file(f.out, f.episodes, {**f.header(), MADE_BY: m})
+        for f, m in zip(files, made_by, strict=True)
     ]
 
 

@@ -1,0 +1,147 @@
+"""Results files: a resume under another setting, an --out that is not ours, rows not ours."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+
+from tests.pipeline.test_cli import TINY, invoke
+from unrest.evaluation.evaluate import ExpertPolicy, evaluate, finished_episodes
+from unrest.evaluation.results import ResultsError, summary_path
+
+ENV = "unrest/ToyDriving-v0"
+
+
+def expert(out: Path, *extra: str | int | Path) -> tuple[int, str]:
+    args = ("evaluate", "--policy", "expert", "--env", ENV, "--episodes", 2, "--out", out)
+    return invoke(*args, "--quiet", *extra)
+
+
+def on_run(run: Path, out: Path, *extra: str | int | Path) -> tuple[int, str]:
+    args = ("evaluate", "--run", run, "--env", ENV, "--episodes", 2, "--out", out, "--quiet")
+    return invoke(*args, *extra)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """Two bc runs on the same data that differ in their seed, hence in their weights."""
+    root = tmp_path_factory.mktemp("results")
+    data = root / "toy.npz"
+    code, output = invoke("collect", "--env", ENV, "--episodes", 8, "--out", data, "--quiet")
+    assert code == 0, output
+    fitted = []
+    for seed in (1, 2):
+        run = root / f"bc{seed}"
+        code, output = invoke(
+            "fit", "--data", data, "--out", run, "--method", "bc", *TINY, "--steps", 5,
+            "--seed", seed,
+        )  # fmt: skip
+        assert code == 0, output
+        fitted.append(run)
+    return fitted[0], fitted[1]
+
+
+def assert_refused(code: int, output: str, *words: str) -> None:
+    assert code == 2, output
+    assert output.startswith("error:") and len(output.strip().splitlines()) == 1, output
+    for word in words:
+        assert word in output, output
+
+
+def test_a_resume_under_another_setting_is_refused_naming_what_differs(
+    runs: tuple[Path, Path], tmp_path: Path
+) -> None:
+    run1, run2 = runs
+    out = tmp_path / "eval.jsonl"
+    code, output = on_run(run1, out)
+    assert code == 0, output
+    rows = out.read_text()
+    summary = json.loads(summary_path(out).read_text())
+    assert summary["made_by"]["policy"]["kind"] == "run"
+    assert len(summary["made_by"]["policy"]["weights_sha256"]) == 64
+
+    assert_refused(*on_run(run2, out), "policy.run", "policy.weights_sha256")
+    assert_refused(*expert(out), 'policy.kind "run" -> "expert"')
+    assert_refused(*on_run(run1, out, "--seed", 7), "seed 0 -> 7")
+    assert_refused(*on_run(run1, out, "--set", "eta=0.9"), "policy.planner")
+    assert out.read_text() == rows  # nothing ran, nothing was reported under the new labels
+    assert json.loads(summary_path(out).read_text()) == summary
+
+    code, output = on_run(run1, out, "--episodes", 3)  # the same setting, extended: resumed
+    assert code == 0, output
+    assert sorted(finished_episodes(out)) == [0, 1, 2]
+    assert out.read_text().startswith(rows)
+
+
+def test_a_run_whose_weights_changed_is_refused(runs: tuple[Path, Path], tmp_path: Path) -> None:
+    run1, _ = runs
+    out = tmp_path / "eval.jsonl"
+    assert on_run(run1, out)[0] == 0
+    weights = run1 / "policy" / "policy.safetensors"
+    saved = weights.read_bytes()
+    try:
+        weights.write_bytes(saved[:-1] + bytes([saved[-1] ^ 1]))
+        assert_refused(*on_run(run1, out), "policy.weights_sha256")
+    finally:
+        weights.write_bytes(saved)
+
+
+def test_env_kwargs_are_part_of_the_setting(tmp_path: Path) -> None:
+    out = tmp_path / "eval.jsonl"
+    evaluate(ENV, ExpertPolicy(), episodes=1, seed=0, out=out, n_envs=1, progress=False)
+    with pytest.raises(ResultsError, match="env_kwargs"):
+        evaluate(
+            ENV,
+            ExpertPolicy(),
+            episodes=1,
+            seed=0,
+            out=out,
+            env_kwargs={"p_aggressive": 0.3},
+            progress=False,
+        )
+
+
+def test_an_unrelated_out_is_refused_before_any_episode(tmp_path: Path) -> None:
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes\n")
+    assert_refused(*expert(notes), "notes.txt", "not a results file")
+    assert notes.read_text() == "my notes\n"
+    assert not summary_path(notes).exists()
+
+    assert_refused(*expert(tmp_path), "is a directory")
+
+    fresh = tmp_path / "fresh.jsonl"
+    summary_path(fresh).write_text('{"mine": true}\n')  # a file of the user's where ours goes
+    assert_refused(*expert(fresh), "fresh.summary.json", "refusing to overwrite")
+    assert summary_path(fresh).read_text() == '{"mine": true}\n'
+    assert not fresh.exists()
+
+
+@pytest.mark.parametrize(
+    "line", ["hello", '{"episode": "three"}', "[1, 2]", '{"return": 1.0}', '{"episode": -1}']
+)
+def test_rows_not_ours_give_an_error_line(line: str, tmp_path: Path) -> None:
+    out = tmp_path / "eval.jsonl"
+    assert expert(out)[0] == 0
+    with out.open("a") as f:
+        f.write(line + "\n")
+    assert_refused(*expert(out, "--episodes", 3), "eval.jsonl: line 3", "not a result row")
+
+
+def test_rows_under_another_label_are_refused(tmp_path: Path) -> None:
+    """As the benchmark labels its rows: another entry's rows in the file are refused."""
+    out = tmp_path / "eval.jsonl"
+    evaluate(ENV, ExpertPolicy(), episodes=1, seed=0, out=out, label={"entry": "a"}, progress=False)
+    with pytest.raises(ResultsError, match=re.escape('label.entry "a" -> "b"')):
+        evaluate(
+            ENV,
+            ExpertPolicy(),
+            episodes=1,
+            seed=0,
+            out=out,
+            label={"entry": "b"},
+            progress=False,
+        )
