@@ -8,6 +8,7 @@ exits with status 2, without a traceback.
 
 from __future__ import annotations
 
+import errno
 import functools
 import json
 import logging
@@ -29,6 +30,11 @@ app = typer.Typer(
 
 _KEYS_HELP = "\n\n".join(f"{key}: {text}" for key, text in field_help(FitConfig).items())
 CONFIG_EPILOG = "Configuration keys for --set KEY=VALUE and --config FILE:\n\n" + _KEYS_HELP
+
+
+# A full disk, a read-only filesystem or a directory without write permission: the user's
+# to fix, not a bug, so one line naming the path rather than a traceback.
+_DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EDQUOT})
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -58,6 +64,11 @@ def _guard(fn: Callable[..., Any]) -> Callable[..., Any]:
         except _user_errors() as e:
             message = e.args[0] if isinstance(e, KeyError) and e.args else e
             typer.echo(f"error: {message}", err=True)
+            raise typer.Exit(code=2) from None
+        except OSError as e:
+            if e.errno not in _DISK_ERRNOS:
+                raise
+            typer.echo(f"error: {e.filename or 'a file'}: {e.strerror}", err=True)
             raise typer.Exit(code=2) from None
 
     return wrapper

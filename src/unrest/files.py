@@ -22,15 +22,18 @@ class CheckpointError(RuntimeError):
 @contextlib.contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """A temporary sibling of ``path`` for the block to write; renamed over ``path`` when the
-    block ends, removed when it raises."""
+    block ends, removed when it raises. An OSError that names no file (a write on a full disk)
+    is raised again naming ``path``, for the one-line error the CLI prints."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
         yield Path(tmp)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError) and e.errno is not None and e.filename in (None, tmp):
+            raise OSError(e.errno, e.strerror, str(path)) from e
         raise
 
 

@@ -14,7 +14,6 @@ setting is refused (``unrest.evaluation.results``).
 from __future__ import annotations
 
 import functools
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,8 +31,10 @@ from unrest.evaluation.jobs import Job, PolicyRecipe, Setting, freeze, run_group
 from unrest.evaluation.ray_executor import run_on_ray
 from unrest.evaluation.results import (
     MADE_BY,
+    append_row,
     claim,
     finished_episodes,
+    open_rows,
     summary_path,
 )
 from unrest.evaluation.workers import run_in_workers
@@ -177,10 +178,8 @@ def run_jobs(
 
     def write(job: Job, row: dict[str, Any]) -> None:
         if job.out not in sinks:
-            job.out.parent.mkdir(parents=True, exist_ok=True)
-            sinks[job.out] = job.out.open("a")
-        sinks[job.out].write(json.dumps({**dict(job.label), **row}) + "\n")
-        sinks[job.out].flush()
+            sinks[job.out] = open_rows(job.out)
+        append_row(sinks[job.out], job.out, {**dict(job.label), **row})
         bar.update(1)
 
     try:

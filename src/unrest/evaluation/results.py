@@ -1,5 +1,5 @@
-"""The JSONL results file of an evaluation and the summary beside it: who made them and reading
-the rows back.
+"""The JSONL results file of an evaluation and the summary beside it: who made them, reading the
+rows back, and appending one row so that a full disk never leaves a torn one.
 
 The summary (``NAME.summary.json``) records under ``made_by`` what made the rows: the env id
 and kwargs, the base seed, the row labels and the policy (a run's directory, a hash of its
@@ -14,10 +14,14 @@ same sequence.
 from __future__ import annotations
 
 import json
+import logging
+import os
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from unrest.files import atomic_write_json
+
+log = logging.getLogger(__name__)
 
 MADE_BY = "made_by"
 """The summary key that records what made a results file; its presence marks the summary ours."""
@@ -72,6 +76,18 @@ def finished_episodes(path: Path) -> dict[int, dict[str, Any]]:
     return done
 
 
+def drop_torn_line(path: Path) -> None:
+    """Cut a torn last line off ``path`` (saying so), so the next row starts a line of its own."""
+    if not path.is_file():
+        return
+    lines, torn = _read_lines(path)
+    if torn:
+        keep = sum(len(line.encode()) + 1 for line in lines)
+        with path.open("r+b") as f:
+            f.truncate(keep)
+        log.warning("%s: dropped a torn last line (an interrupted write); resuming", path)
+
+
 def _ours(summary: Path) -> dict[str, Any] | None:
     """The summary's record of what made the results file, None when there is no summary;
     a file there that is not our summary is refused (and never overwritten)."""
@@ -123,6 +139,31 @@ def claim(out: Path, made_by: dict[str, Any], header: dict[str, Any]) -> None:
                 f"{out}: holds results of another setting ({'; '.join(differs)}); choose "
                 "another --out, or delete it and its summary"
             )
+        drop_torn_line(out)
         finished_episodes(out)  # refuse rows not ours before any episode runs
     if recorded != made_by or not has_rows:
         atomic_write_json(summary_path(out), {**header, MADE_BY: made_by})
+
+
+def open_rows(path: Path) -> BinaryIO:
+    """``path`` opened to append rows, unbuffered: a row is on its way to disk, or not at all."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return open(path, "ab", buffering=0)
+
+
+def append_row(f: BinaryIO, path: Path, row: dict[str, Any]) -> None:
+    """Append one row to ``f`` (from :func:`open_rows`): one write (repeated only after a short
+    one), synced; a write that fails (a full disk) is cut back to the last complete row and
+    raised as a :class:`ResultsError` naming the file, so no later row is glued onto a torn one."""
+    data = memoryview((json.dumps(row) + "\n").encode())
+    start = os.lseek(f.fileno(), 0, os.SEEK_END)
+    try:
+        while data:
+            data = data[f.write(data) or 0 :]
+        os.fsync(f.fileno())
+    except OSError as e:
+        os.ftruncate(f.fileno(), start)
+        raise ResultsError(
+            f"{path}: cannot write episode {row.get('episode')}'s result ({e.strerror or e}); "
+            "the file is cut back to its last complete row, and re-running resumes it"
+        ) from e
