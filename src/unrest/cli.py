@@ -15,11 +15,14 @@ import logging
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from unrest.config import TRAINED_MODELS, ConfigError, FitConfig, field_help, resolve_fit_config
+
+if TYPE_CHECKING:
+    pass
 
 app = typer.Typer(
     add_completion=False,
@@ -104,6 +107,54 @@ DataOpt = Annotated[
         help="dataset: a .npz / .hdf5 (D4RL keys) file or a local Minari dataset directory or id",
     ),
 ]
+KeysOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--keys",
+        help="FILE_KEY=KEY: read a D4RL file's key under a D4RL name, e.g. dones=terminals "
+        "(comma-separated pairs; repeatable)",
+    ),
+]
+ActionLowOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--action-low",
+        help="the Box action space's low bounds, comma-separated, one per action dimension "
+        "(with --action-high; default: the file's action space, else the data's range)",
+    ),
+]
+ActionHighOpt = Annotated[
+    str | None, typer.Option("--action-high", help="the high bounds, as --action-low")
+]
+
+
+def _load_data(data: Path, keys: list[str] | None, low: str | None, high: str | None) -> Any:
+    """The dataset of --data, with the --keys mapping and the --action-low/high bounds."""
+    from unrest.data.episode import ActionSpec
+    from unrest.data.io import load_dataset
+
+    mapping = {}
+    for pair in (p for text in keys or [] for p in text.split(",") if p.strip()):
+        file_key, sep, key = (part.strip() for part in pair.partition("="))
+        if not (sep and file_key and key):
+            raise ConfigError(f"--keys {pair!r}: expected FILE_KEY=KEY, e.g. dones=terminals")
+        mapping[file_key] = key
+    spec = None
+    if (low is None) != (high is None):
+        raise ConfigError("--action-low and --action-high go together")
+    if low is not None and high is not None:
+        bounds = []
+        for flag, text in (("--action-low", low), ("--action-high", high)):
+            try:
+                bounds.append(tuple(float(v) for v in text.split(",")))
+            except ValueError:
+                raise ConfigError(f"{flag} {text!r}: expected comma-separated numbers") from None
+        if len(bounds[0]) != len(bounds[1]):
+            raise ConfigError("--action-low and --action-high need as many numbers each")
+        spec = ActionSpec(kind="box", dim=len(bounds[0]), low=bounds[0], high=bounds[1])
+    return load_dataset(data, action_spec=spec, keys=mapping)
+
+
 OutOpt = Annotated[
     Path,
     typer.Option(
@@ -213,13 +264,13 @@ def _fit_stages(
     device: str | None,
     steps: int | None,
     quiet: bool,
+    data_options: tuple[list[str] | None, str | None, str | None],
 ) -> None:
-    from unrest.data.io import load_dataset
     from unrest.pipeline.fit import prepare_run, run_stage
     from unrest.runs import STAGES
 
     cfg = _resolve(method, preset, config, assignments, seed, device, steps)
-    dataset = load_dataset(data)
+    dataset = _load_data(data, *data_options)
     ctx = prepare_run(cfg, dataset, out, progress=not quiet)
     for stage in stages or STAGES[cfg.method]:
         if stage not in STAGES[cfg.method]:
@@ -244,9 +295,15 @@ def _fit_command(name: str, stages: tuple[str, ...] | None, doc: str) -> None:
         seed: SeedOpt = None,
         device: DeviceOpt = None,
         steps: StepsOpt = None,
+        keys: KeysOpt = None,
+        action_low: ActionLowOpt = None,
+        action_high: ActionHighOpt = None,
         quiet: QuietOpt = False,
     ) -> None:
-        _fit_stages(stages, data, out, method, preset, config, set_, seed, device, steps, quiet)
+        _fit_stages(
+            stages, data, out, method, preset, config, set_, seed, device, steps, quiet,
+            (keys, action_low, action_high),
+        )  # fmt: skip
 
     command.__doc__ = doc
     app.command(name=name, epilog=CONFIG_EPILOG)(_guard(command))
@@ -391,11 +448,17 @@ def evaluate(
 
 @app.command()
 @_guard
-def info(data: DataOpt) -> None:
+def info(
+    data: DataOpt,
+    keys: KeysOpt = None,
+    action_low: ActionLowOpt = None,
+    action_high: ActionHighOpt = None,
+) -> None:
     """Describe a dataset: sizes, action space, episode lengths and returns."""
-    from unrest.data.io import describe_dataset, load_dataset
+    from unrest.data.io import describe_dataset
 
-    typer.echo(json.dumps(describe_dataset(load_dataset(data)), indent=2, default=str))
+    dataset = _load_data(data, keys, action_low, action_high)
+    typer.echo(json.dumps(describe_dataset(dataset), indent=2, default=str))
 
 
 @app.command()
@@ -615,13 +678,15 @@ def diagnose(
         Path | None,
         typer.Option("--out", help="JSON to write (default RUN/diagnose.json; a PNG goes beside)"),
     ] = None,
+    keys: KeysOpt = None,
+    action_low: ActionLowOpt = None,
+    action_high: ActionHighOpt = None,
 ) -> None:
     """Check that the policy reads its conditions and that they lie where training put them:
     condition sensitivity on DATA's windows (pass data the run was not trained on for a
     held-out reading), u at t = 0 against eps, uncertain shares by timestep, the predictor's
     flags (leave-one-out on the run's own data) and, with --env, the global-return bins the
     planner feeds against those it realises. `unrest report RUN` draws the figure again."""
-    from unrest.data.io import load_dataset
     from unrest.evaluation.diagnose import diagnose as run_diagnose
     from unrest.evaluation.figures.diagnostics import plot_diagnostics
     from unrest.files import atomic_write_json
@@ -630,7 +695,7 @@ def diagnose(
         raise ConfigError(f"{run} is not a fitted run directory (no run.json)")
     result = run_diagnose(
         run,
-        load_dataset(data),
+        _load_data(data, keys, action_low, action_high),
         env_id=env,
         env_kwargs=_env_kwargs(env_kwargs) or None,
         episodes=episodes,

@@ -292,6 +292,10 @@ def _poke(key: str, index: tuple[int, ...], value: float) -> Callable[[dict[str,
 BAD_D4RL: dict[str, tuple[Callable[[dict[str, Any]], None], list[str]]] = {
     "missing rewards": (lambda a: a.pop("rewards"), ["missing key", "rewards"]),
     "missing observations": (lambda a: a.pop("observations"), ["observations"]),
+    "dones, not terminals": (
+        lambda a: a.update(dones=a.pop("terminals")),
+        ["missing key(s) terminals", "ignored ['dones']", "--keys FILE_KEY=terminals"],
+    ),
     "short rewards": (_set("rewards", lambda a: a["rewards"][:-1]), ["rewards", "20 rows"]),
     "long actions": (_set("actions", lambda a: np.concatenate([a["actions"]] * 2)), ["actions"]),
     "short timeouts": (_set("timeouts", lambda a: a["timeouts"][:5]), ["timeouts"]),
@@ -343,6 +347,39 @@ BAD_D4RL: dict[str, tuple[Callable[[dict[str, Any]], None], list[str]]] = {
         ["actions", "episode 0, step 1", "whole"],
     ),
 }
+
+
+# A --keys mapping (file key -> D4RL key) that cannot apply, and what its error names.
+BAD_KEYS: dict[str, tuple[dict[str, str], list[str]]] = {
+    "absent file key": ({"done": "terminals"}, ["--keys maps done", "lacks"]),
+    "unknown D4RL key": ({"rewards": "reward"}, ["--keys rewards=reward", "not a D4RL key"]),
+}
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".hdf5"])
+def test_keys_map_a_file_of_other_names(tmp_path: Path, suffix: str) -> None:
+    arrays = d4rl_arrays()
+    arrays["dones"] = arrays.pop("terminals")
+    arrays["obs"] = arrays.pop("observations")
+    path = tmp_path / f"other{suffix}"
+    if suffix == ".npz":
+        write_npz(path, arrays)
+    else:
+        with h5py.File(path, "w") as f:
+            for key, value in arrays.items():
+                f.create_dataset(key, data=value)
+    loaded = load_dataset(path, keys={"dones": "terminals", "obs": "observations"})
+    assert loaded.n_episodes == 4 and len(loaded) == 20
+
+
+@pytest.mark.parametrize("case", sorted(BAD_KEYS))
+def test_bad_keys(tmp_path: Path, case: str) -> None:
+    keys, expected = BAD_KEYS[case]
+    path = tmp_path / "d.npz"
+    write_npz(path, d4rl_arrays())
+    message = error_of(lambda: load_dataset(path, keys=keys))
+    for fragment in expected:
+        assert fragment in message, message
 
 
 @pytest.mark.parametrize("suffix", [".npz", ".hdf5"])

@@ -43,9 +43,14 @@ _D4RL_OPTIONAL = ("timeouts", "next_observations", "action_low", "action_high", 
 _INFO_PREFIX = "infos/"
 
 
-def _wrap_read_errors(
-    path: Path, read: Callable[[], dict[str, np.ndarray]]
-) -> dict[str, np.ndarray]:
+D4RL_KEYS = (*_D4RL_REQUIRED, *_D4RL_OPTIONAL)
+"""The keys a D4RL file may hold (besides ``infos/<key>``); ``keys`` maps a file's own to them."""
+
+Read = tuple[dict[str, np.ndarray], list[str]]
+"""What a reader returns: the arrays under their D4RL keys, and the file's keys it ignored."""
+
+
+def _wrap_read_errors(path: Path, read: Callable[[], Read]) -> Read:
     if path.stat().st_size == 0:
         raise DataError(f"{path}: the file is empty (0 bytes)")
     try:
@@ -59,39 +64,52 @@ def _wrap_read_errors(
 
 
 def _wanted(key: str) -> bool:
-    return key in _D4RL_REQUIRED or key in _D4RL_OPTIONAL or key.startswith(_INFO_PREFIX)
+    return key in D4RL_KEYS or key.startswith(_INFO_PREFIX)
 
 
-def read_npz(path: Path) -> dict[str, np.ndarray]:
-    def read() -> dict[str, np.ndarray]:
+def _renamed(path: Path, file_keys: list[str], keys: Mapping[str, str]) -> dict[str, str]:
+    """File key -> D4RL key of every key read (``keys`` renaming some); the rest is ignored."""
+    absent = sorted(set(keys) - set(file_keys))
+    if absent:
+        raise DataError(
+            f"{path}: --keys maps {', '.join(absent)}, which the file lacks (it has "
+            f"{sorted(file_keys)})"
+        )
+    names = {key: keys.get(key, key) for key in file_keys}
+    return {key: name for key, name in names.items() if _wanted(name)}
+
+
+def read_npz(path: Path, keys: Mapping[str, str] | None = None) -> Read:
+    def read() -> Read:
         loaded = np.load(path, allow_pickle=False)
         if not isinstance(loaded, np.lib.npyio.NpzFile):
             raise DataError(f"{path}: not an .npz archive (a single .npy array?)")
         with loaded as archive:
+            names = _renamed(path, list(archive.files), keys or {})
             arrays = {}
-            for key in archive.files:
-                if _wanted(key):
-                    try:
-                        arrays[key] = np.asarray(archive[key])
-                    except ValueError as e:  # object arrays refuse to load without pickle
-                        raise DataError(f"{path}: {key}: cannot be read ({e})") from e
-            return arrays
+            for key, name in names.items():
+                try:
+                    arrays[name] = np.asarray(archive[key])
+                except ValueError as e:  # object arrays refuse to load without pickle
+                    raise DataError(f"{path}: {key}: cannot be read ({e})") from e
+            return arrays, sorted(set(archive.files) - set(names))
 
     return _wrap_read_errors(path, read)
 
 
-def read_hdf5(path: Path) -> dict[str, np.ndarray]:
-    def read() -> dict[str, np.ndarray]:
+def read_hdf5(path: Path, keys: Mapping[str, str] | None = None) -> Read:
+    def read() -> Read:
         arrays = {}
         with h5py.File(path, "r") as f:
-            for key in (*_D4RL_REQUIRED, *_D4RL_OPTIONAL):
-                if key in f:
-                    arrays[key] = _hdf5_array(path, key, f[key])
+            file_keys = [k for k in f if k != "infos"]
+            names = _renamed(path, file_keys, keys or {})
+            for key, name in names.items():
+                arrays[name] = _hdf5_array(path, key, f[key])
             infos = f.get("infos")
             if isinstance(infos, h5py.Group):
                 for key, item in infos.items():
                     arrays[_INFO_PREFIX + key] = _hdf5_array(path, _INFO_PREFIX + key, item)
-        return arrays
+            return arrays, sorted(set(file_keys) - set(names))
 
     return _wrap_read_errors(path, read)
 
@@ -175,16 +193,23 @@ def _infer_action_spec(src: str, actions: np.ndarray, starts: np.ndarray) -> Act
     )
 
 
-def load_d4rl(
-    arrays: dict[str, np.ndarray], src: str, action_spec: ActionSpec | None, name: str
-) -> EpisodeDataset:
+def _numbers(values: tuple[float, ...]) -> str:
+    return ",".join(f"{v:.4g}" for v in values)
+
+
+def load_d4rl(read: Read, src: str, action_spec: ActionSpec | None, name: str) -> EpisodeDataset:
     """Cut and check the arrays :func:`read_npz`/:func:`read_hdf5` read from ``src``.
 
-    The action spec is ``action_spec``, else the stored ``action_*`` keys, else inferred.
+    The action spec is ``action_spec``, else the stored ``action_*`` keys, else inferred from
+    the data's range (with a warning that gives the bounds).
     """
+    arrays, ignored = read
     missing = [key for key in _D4RL_REQUIRED if key not in arrays]
     if missing:
-        raise DataError(f"{src}: missing key(s) {', '.join(missing)} (has {sorted(arrays)})")
+        hint = (
+            f"; it ignored {ignored}: map one with --keys FILE_KEY={missing[0]}" if ignored else ""
+        )
+        raise DataError(f"{src}: missing key(s) {', '.join(missing)} (has {sorted(arrays)}{hint})")
     observations = arrays["observations"]
     require_numeric(src, "observations", observations)
     if observations.ndim != 2:
@@ -245,9 +270,16 @@ def load_d4rl(
             {key[len(_INFO_PREFIX) :]: info[s : e + 1] for key, info in infos.items()}
             for s, e in zip(starts, ends, strict=True)
         ]
-    spec = (
-        action_spec or _stored_action_spec(src, arrays) or _infer_action_spec(src, actions, starts)
-    )
+    spec = action_spec or _stored_action_spec(src, arrays)
+    if spec is None:
+        spec = _infer_action_spec(src, actions, starts)
+        if not spec.is_discrete:
+            warnings.warn(
+                f"{src}: the file stores no action space; Box bounds inferred from the data's "
+                f"range: low {_numbers(spec.low)}, high {_numbers(spec.high)} (give the "
+                "true ones with --action-low/--action-high)",
+                stacklevel=2,
+            )
     converted = convert_actions(src, "actions", actions, spec, starts)
     return EpisodeDataset(
         episodes=tuple(episodes_from_flat(src, flat, converted)),

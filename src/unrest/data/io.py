@@ -21,13 +21,13 @@ These checks, shared by every format, are in :mod:`unrest.data.validation`.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
-from unrest.data.d4rl import load_d4rl, read_hdf5, read_npz, save_hdf5, save_npz
+from unrest.data.d4rl import D4RL_KEYS, load_d4rl, read_hdf5, read_npz, save_hdf5, save_npz
 from unrest.data.episode import ActionSpec, DataError, EpisodeDataset
 from unrest.data.minari_io import (
     is_minari_main_file,
@@ -54,16 +54,32 @@ class DatasetNotFoundError(DataError, FileNotFoundError):
 
 
 def load_dataset(
-    path: PathLike, *, action_spec: ActionSpec | None = None, name: str | None = None
+    path: PathLike,
+    *,
+    action_spec: ActionSpec | None = None,
+    name: str | None = None,
+    keys: Mapping[str, str] | None = None,
 ) -> EpisodeDataset:
     """Load and validate a D4RL ``.npz``/``.hdf5`` file or a local Minari dataset.
 
     ``action_spec`` overrides the action space the file declares or implies (Minari: its action
     space; D4RL: the stored ``action_*`` keys, else Discrete with ``n = max + 1`` for 1-D integer
-    actions, else a Box spanning the data widened slightly); actions are checked against it.
-    ``name`` defaults to the file stem or the Minari dataset id.
+    actions, else a Box spanning the data widened slightly, with a warning that gives it);
+    actions are checked against it. ``name`` defaults to the file stem or the Minari dataset
+    id. ``keys`` maps a D4RL file's own keys to the D4RL ones (``{"dones": "terminals"}``).
     """
     p = Path(path)
+    keys = dict(keys or {})
+    unknown = sorted(
+        k for k, v in keys.items() if v not in D4RL_KEYS and not v.startswith("infos/")
+    )
+    if unknown:
+        raise DataError(
+            f"--keys {', '.join(f'{k}={keys[k]}' for k in unknown)}: not a D4RL key; the keys "
+            f"are {', '.join(D4RL_KEYS)} and infos/NAME"
+        )
+    if keys and not (p.is_file() and p.suffix.lower() in (".npz", ".hdf5", ".h5")):
+        raise DataError(f"{path}: --keys applies to D4RL .npz/.hdf5 files only")
     if p.is_dir():
         return load_minari(minari_data_dir(p), action_spec, name)
     if p.is_file():
@@ -71,9 +87,9 @@ def load_dataset(
             return load_minari(p.parent, action_spec, name)
         suffix = p.suffix.lower()
         if suffix == ".npz":
-            arrays = read_npz(p)
+            arrays = read_npz(p, keys)
         elif suffix in (".hdf5", ".h5"):
-            arrays = read_hdf5(p)
+            arrays = read_hdf5(p, keys)
         else:
             raise DataError(
                 f"{p}: unknown dataset format {suffix!r}; expected .npz, .hdf5/.h5 or a Minari "
