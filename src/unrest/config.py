@@ -79,7 +79,10 @@ class TrainConfig:
     )
     steps: int = option(0, "optimiser steps; 0 derives them from the paper's epoch rule", ge=0)
     max_steps: int = option(
-        0, "upper cap on derived steps, to keep the epoch rule practical (0: no cap)", ge=0
+        200_000,
+        "upper cap on derived steps: the epoch rule grows as the data shrinks (3,368 "
+        "transitions would give the returns stage 207,830 steps); 0: no cap",
+        ge=0,
     )
     checkpoint_every: int = option(500, "steps between resumable checkpoints", ge=1)
     log_every: int = option(50, "steps between CSV / TensorBoard log rows", ge=1)

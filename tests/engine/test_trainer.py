@@ -5,8 +5,10 @@ from __future__ import annotations
 import csv
 import io
 import json
+import logging
 import math
 import pickle
+import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -26,6 +28,7 @@ from unrest.engine.checkpoint import (
 )
 from unrest.engine.inference import inference
 from unrest.engine.trainer import (
+    TIMED_STEPS,
     derived_steps,
     make_optimizer,
     train,
@@ -423,13 +426,17 @@ def test_warmup_is_applied_inside_train(tmp_path: Path) -> None:
 
 def test_derived_steps_epoch_rule() -> None:
     for n, n_ref, batch in ((50_000, 50.0, 256), (1234, 200.0, 64), (10**7, 1.0, 256)):
-        cfg = TrainConfig(n_ref=n_ref, batch_size=batch)
+        cfg = TrainConfig(n_ref=n_ref, batch_size=batch, max_steps=0)
         epochs = max(1, int(1e6 / n * n_ref))
         assert derived_steps(cfg, n) == epochs * math.ceil(n / batch)
     # the paper's own example: 1e6 / 50_000 * 50 = 1000 epochs of ceil(50000 / 256) = 196 steps
     assert derived_steps(TrainConfig(n_ref=50.0, batch_size=256), 50_000) == 196_000
     # at least one epoch, even on a huge dataset
-    assert derived_steps(TrainConfig(n_ref=1.0, batch_size=100), 10**8) == 10**6
+    assert derived_steps(TrainConfig(n_ref=1.0, batch_size=100, max_steps=0), 10**8) == 10**6
+    # the rule grows as the data shrinks: capped by default (3,368 transitions, the returns
+    # stage of the paper preset: 207,830 steps uncapped)
+    assert derived_steps(TrainConfig(max_steps=0), 3368) == 207_830
+    assert derived_steps(TrainConfig(), 3368) == 200_000
     assert derived_steps(TrainConfig(steps=17, max_steps=5), 1000) == 17  # steps override
     assert derived_steps(TrainConfig(max_steps=500), 1000) == 500  # cap
     assert derived_steps(TrainConfig(max_steps=10**12, n_ref=1.0, batch_size=10), 10**6) == 10**5
@@ -460,3 +467,22 @@ def test_inference_guard_restores_mode_and_disables_dropout() -> None:
     with inference(model):
         pass
     assert not model.training
+
+
+def test_the_time_left_is_estimated_after_the_first_steps(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    slow = return_loss_fn(make_return_model())
+
+    def loss_fn(rng: np.random.Generator) -> torch.Tensor:
+        time.sleep(0.01)
+        return slow(rng)
+
+    model = make_return_model()
+    with caplog.at_level(logging.INFO, logger="unrest"):
+        train(
+            model, loss_fn, train_cfg(steps=10**6), n_samples=40, work_dir=tmp_path, name="m",
+            seed=0, progress=False, stop_after=TIMED_STEPS + 1,
+        )  # fmt: skip
+    (record,) = [r for r in caplog.records if "steps left" in r.getMessage()]
+    assert record.levelno == logging.WARNING and "over an hour" in record.getMessage()

@@ -12,6 +12,7 @@ a checkpoint directory that the pointer does not name is an unfinished write and
 from __future__ import annotations
 
 import csv
+import logging
 import math
 import shutil
 import time
@@ -29,6 +30,11 @@ from unrest.config import TrainConfig
 from unrest.engine.checkpoint import load_tensors, save_tensors
 from unrest.files import atomic_write_json, read_json
 from unrest.threads import apply_thread_policy, training_work
+
+log = logging.getLogger(__name__)
+
+TIMED_STEPS = 5
+"""Steps timed at the start of a training to estimate the rest (a warning when over an hour)."""
 
 LossFn = Callable[[np.random.Generator], torch.Tensor]
 """Draws a batch with the given generator and returns the scalar training loss."""
@@ -252,6 +258,8 @@ def train(
                     writer.add_scalar("loss", loss_value, done)
                     writer.add_scalar("lr", lr, done)
                     bar.set_postfix(loss=f"{loss_value:.4f}")
+                if done - start == TIMED_STEPS and done < total:
+                    _log_estimate(name, total - done, (time.perf_counter() - t0) / TIMED_STEPS)
                 if done % cfg.checkpoint_every == 0 and done < total:
                     ckpts.save(done, module, opt, sched, loss.item())
             if end < total:
@@ -260,6 +268,21 @@ def train(
         writer.close()
     return TrainResult(
         steps=end, final_loss=loss_value, resumed_from=start, seconds=time.perf_counter() - t0
+    )
+
+
+def _log_estimate(name: str, remaining: int, seconds_per_step: float) -> None:
+    """How long the rest of a training takes at the pace of its first steps."""
+    eta = remaining * seconds_per_step
+    level = logging.WARNING if eta > 3600 else logging.INFO
+    log.log(
+        level,
+        "%s: %d steps left, about %.1f hours at %.3g s/step%s",
+        name,
+        remaining,
+        eta / 3600,
+        seconds_per_step,
+        " (over an hour: fewer with --steps or --set *.train.max_steps=N)" if eta > 3600 else "",
     )
 
 

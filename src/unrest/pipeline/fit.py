@@ -23,13 +23,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from unrest.baselines import fit_baseline
+from unrest.baselines import BASELINE_CONFIGS, fit_baseline
 from unrest.config import FitConfig, to_dict
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, pack, timestep_quantiles
 from unrest.engine.checkpoint import save_model
 from unrest.engine.inference import resolve_device
-from unrest.engine.trainer import clear_checkpoints, train
+from unrest.engine.trainer import clear_checkpoints, derived_steps, train
 from unrest.models.decision import Condition, DecisionSpec, DecisionTransformer
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.pipeline.batches import (
@@ -539,13 +539,49 @@ _STAGE_FUNCS: dict[str, Callable[[FitContext], dict[str, Any]]] = {
 # ---------------------------------------------------------------------------------------------
 
 
+def training_plan(config: FitConfig, n_samples: int) -> dict[str, tuple[int, int]]:
+    """Per stage of the method, its optimiser steps and what the epoch rule alone would give
+    (the two differ where ``max_steps`` caps it)."""
+    trained = {
+        "returns": config.returns.train,
+        "policy": config.policy.train,
+        "truncated": config.truncated.train,
+    }
+    if config.method in BASELINE_CONFIGS:
+        trained["baseline"] = getattr(config, config.method).train
+    plan = {
+        stage: (derived_steps(cfg, n_samples), derived_steps(replace(cfg, max_steps=0), n_samples))
+        for stage, cfg in trained.items()
+        if stage in STAGES[config.method]
+    }
+    if "predictor" in STAGES[config.method]:
+        steps = config.predictor.network_steps
+        plan["predictor"] = (steps, steps)
+    return plan
+
+
+def _log_plan(config: FitConfig, n_samples: int) -> None:
+    parts = [
+        f"{stage} {steps:,}" + (f" (capped from {uncapped:,})" if uncapped > steps else "")
+        for stage, (steps, uncapped) in training_plan(config, n_samples).items()
+    ]
+    log.info(
+        "plan: %s transitions; optimiser steps per stage: %s (each stage's time is estimated "
+        "after its first steps)",
+        f"{n_samples:,}",
+        ", ".join(parts),
+    )
+
+
 def prepare_run(
     config: FitConfig, dataset: EpisodeDataset, run_dir: Path, progress: bool = True
 ) -> FitContext:
-    """Write (or check) ``run.json`` and ``data.json``, and pack the data for the stages."""
+    """Write (or check) ``run.json`` and ``data.json``, pack the data for the stages and log
+    the training plan."""
     write_run_document(run_dir, config, dataset.name)
     norm = dataset.norm_stats()
     packed = pack(dataset, norm)
+    _log_plan(config, packed.n_steps)
     write_data_document(run_dir, data_document(dataset, norm, packed))
     return FitContext(
         config=config,
