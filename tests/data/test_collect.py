@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+import minari
 import numpy as np
 import pytest
 
+from tests.pipeline.test_cli import invoke
 from unrest.data import (
     ActionSpec,
     DataError,
@@ -221,3 +224,33 @@ def test_workers_are_processes() -> None:
 def test_unpicklable_factories_are_refused_for_workers() -> None:
     with pytest.raises(TypeError, match=r"functools\.partial"):
         collect_episodes(lambda: WalkEnv(), NoisyController, 2, seed=0, workers=2, progress=False)
+
+
+def test_collected_minari_datasets_round_trip_through_minari(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A relative --out works, and Minari's own API lists, loads, recovers the env and reads
+    the episodes of what `unrest collect` wrote."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "root"))
+    env = "unrest/ToyDriving-v0"
+    code, output = invoke("collect", "--env", env, "--episodes", 3, "--out", "data/x", "--quiet")
+    assert code == 0, output
+    assert load_dataset("data/x").n_episodes == 3
+    code, output = invoke(
+        "collect", "--env", env, "--episodes", 3, "--out", "root/unrest/toy-v0", "--quiet"
+    )
+    assert code == 0, output
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no namespace or misconfiguration warning
+        assert "unrest/toy-v0" in minari.list_local_datasets()
+        opened = minari.load_dataset("unrest/toy-v0")
+    space = opened.observation_space
+    assert isinstance(space, gym.spaces.Box)
+    assert np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))
+    recovered = opened.recover_environment()
+    assert recovered.spec is not None and recovered.spec.id == env
+    recovered.close()
+    episodes = list(opened.iterate_episodes())
+    assert len(episodes) == 3
+    assert all(space.contains(e.observations[0]) for e in episodes)

@@ -144,12 +144,12 @@ def test_minari_output_is_a_real_minari_dataset(tmp_path: Path, monkeypatch: Any
         assert_same_episodes(dataset, load_dataset(tmp_path / path))
 
 
-def test_minari_dataset_id_outside_the_root_gets_a_version(
+def test_minari_dataset_id_outside_the_root_gets_a_namespace_and_a_version(
     tmp_path: Path, monkeypatch: Any
 ) -> None:
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "root"))
     save_dataset(make_dataset(), tmp_path / "my data")
-    assert load_dataset(tmp_path / "my data").name == "my_data-v0"
+    assert load_dataset(tmp_path / "my data").name == "unrest/my_data-v0"  # a namespace
 
 
 def test_reads_minari_collector_style_infos(tmp_path: Path) -> None:

@@ -25,7 +25,9 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
+import gymnasium as gym
 import numpy as np
+from gymnasium.envs.registration import EnvSpec
 
 from unrest.data.d4rl import D4RL_KEYS, load_d4rl, read_hdf5, read_npz, save_hdf5, save_npz
 from unrest.data.episode import ActionSpec, DataError, EpisodeDataset
@@ -45,7 +47,6 @@ Format = Literal["npz", "hdf5", "minari"]
 _WRITERS: dict[Format, Callable[[EpisodeDataset, Path], None]] = {
     "npz": save_npz,
     "hdf5": save_hdf5,
-    "minari": save_minari,
 }
 
 
@@ -105,15 +106,24 @@ def load_dataset(
     )
 
 
-def save_dataset(dataset: EpisodeDataset, path: PathLike, *, format: Format | None = None) -> Path:
+def save_dataset(
+    dataset: EpisodeDataset,
+    path: PathLike,
+    *,
+    format: Format | None = None,
+    env_spec: EnvSpec | None = None,
+    observation_space: gym.spaces.Box | None = None,
+) -> Path:
     """Validate ``dataset`` and write it to ``path``; returns the path written.
 
     ``format`` defaults from the path: ``.npz`` gives D4RL arrays in an npz (with
     ``next_observations``, ``timeouts`` and the action space, see :mod:`unrest.data.d4rl`),
     ``.hdf5``/``.h5`` the same arrays in an HDF5 file, anything else a Minari dataset
     directory that ``minari.load_dataset`` opens (its id is the path relative to the Minari root
-    when the path lies under it, else the directory name, ``-v0`` appended when it has no
-    version). An episode that ends neither terminated nor truncated is written truncated.
+    when the path lies under it, else ``unrest/`` and the directory name, ``-v0`` appended when
+    it has no version; ``env_spec`` and ``observation_space``, of the env the data comes from,
+    let Minari's ``recover_environment`` rebuild it and give the observation bounds). An
+    episode that ends neither terminated nor truncated is written truncated.
 
     The output is built in a temporary sibling and renamed into place only when complete: a
     failure leaves no partial output and an existing dataset at ``path`` untouched. An existing
@@ -122,13 +132,16 @@ def save_dataset(dataset: EpisodeDataset, path: PathLike, *, format: Format | No
     """
     target = Path(path)
     fmt = format or _format_from_path(target)
-    if fmt not in _WRITERS:
+    if fmt not in (*_WRITERS, "minari"):
         raise DataError(f"{target}: unknown format {fmt!r}; expected npz, hdf5 or minari")
     if fmt != "minari" and target.is_dir():
         raise DataError(f"{target}: is a directory; cannot write a .{fmt} file there")
     validate_dataset(dataset)
     target.parent.mkdir(parents=True, exist_ok=True)
-    _WRITERS[fmt](dataset, target)
+    if fmt == "minari":
+        save_minari(dataset, target, env_spec, observation_space)
+    else:
+        _WRITERS[fmt](dataset, target)
     return target
 
 

@@ -24,6 +24,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.envs.registration import EnvSpec
 
 from unrest.data.episode import (
     ActionSpec,
@@ -245,13 +246,28 @@ def load_minari(data_dir: Path, action_spec: ActionSpec | None, name: str | None
     )
 
 
-def save_minari(dataset: EpisodeDataset, target: Path) -> None:
+def save_minari(
+    dataset: EpisodeDataset,
+    target: Path,
+    env_spec: EnvSpec | None = None,
+    observation_space: gym.spaces.Box | None = None,
+) -> None:
     """Write a validated ``dataset`` as the Minari dataset directory ``target``, atomically.
 
-    Its id is ``target`` relative to the Minari root when it lies under it, else the directory
-    name, ``-v0`` appended when it has no version.
+    Its id is ``target`` relative to the Minari root when it lies under it, else
+    ``unrest/NAME-v0`` from the directory name (a namespace, as Minari expects). ``env_spec``
+    (the env the data comes from) is recorded for Minari's ``recover_environment``;
+    ``observation_space`` defaults to a Box spanning the data's range (finite bounds).
     """
-    _replace_dir(target, lambda tmp: _write_minari(dataset, tmp, _minari_id_for(target)))
+    space = observation_space or _data_box(dataset)
+    _replace_dir(
+        target, lambda tmp: _write_minari(dataset, tmp, _minari_id_for(target), env_spec, space)
+    )
+
+
+def _data_box(dataset: EpisodeDataset) -> gym.spaces.Box:
+    observations = np.concatenate([ep.observations for ep in dataset.episodes])
+    return gym.spaces.Box(observations.min(axis=0), observations.max(axis=0), dtype=np.float32)
 
 
 def _replace_dir(target: Path, write: Callable[[Path], None]) -> None:
@@ -298,19 +314,27 @@ def _minari_id_for(target: Path) -> str:
     if _MINARI_ID.match(rel):
         return rel
     base = re.sub(r"[^-\w]", "_", target.name) or "dataset"
-    return base if _MINARI_ID.match(base) else f"{base}-v0"
+    return f"unrest/{base}" if _MINARI_ID.match(base) else f"unrest/{base}-v0"
 
 
-def _write_minari(dataset: EpisodeDataset, tmp: Path, dataset_id: str) -> None:
+def _write_minari(
+    dataset: EpisodeDataset,
+    tmp: Path,
+    dataset_id: str,
+    env_spec: EnvSpec | None,
+    observation_space: gym.spaces.Box,
+) -> None:
     """Write through Minari's storage API: no env, no collector (which would need JAX)."""
     import minari
     from minari.data_collector import EpisodeBuffer
     from minari.dataset.minari_storage import MinariStorage
 
     storage = MinariStorage.new(
-        tmp / _MINARI_DATA,
-        observation_space=gym.spaces.Box(-np.inf, np.inf, (dataset.obs_dim,), np.float32),
+        # Absolute: Minari joins a relative data path onto itself (data/x/data/data/x/...).
+        (tmp / _MINARI_DATA).absolute(),
+        observation_space=observation_space,
         action_space=space_from_action_spec(dataset.action_spec),
+        env_spec=env_spec,
         data_format="hdf5",
     )
     storage.update_metadata(

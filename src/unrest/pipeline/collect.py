@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
+from gymnasium.envs.registration import EnvSpec
 
 import unrest.envs
 from unrest.data.collect import collect_episodes
@@ -15,6 +16,19 @@ from unrest.data.io import save_dataset
 
 # Per-step info entries our envs report and datasets keep (see ``unrest.envs``).
 INFO_KEYS = ("revealed",)
+
+
+def env_spaces(
+    env_id: str, env_kwargs: dict[str, Any]
+) -> tuple[EnvSpec | None, gym.spaces.Box, gym.Space[Any]]:
+    """The spec (kwargs included), observation space and action space of an env."""
+    probe = unrest.envs.make(env_id, **env_kwargs)
+    try:
+        spec, obs_space, act_space = probe.spec, probe.observation_space, probe.action_space
+    finally:
+        probe.close()
+    assert isinstance(obs_space, gym.spaces.Box)
+    return spec, obs_space, act_space
 
 
 def expert_dataset(
@@ -31,12 +45,7 @@ def expert_dataset(
             f"no expert for env {env_id!r}; envs with an expert: {', '.join(unrest.envs.env_ids())}"
         )
     kwargs = env_kwargs or {}
-    probe = unrest.envs.make(env_id, **kwargs)
-    try:
-        obs_space, act_space = probe.observation_space, probe.action_space
-    finally:
-        probe.close()
-    assert isinstance(obs_space, gym.spaces.Box)
+    _, obs_space, act_space = env_spaces(env_id, kwargs)
     episodes = collect_episodes(
         functools.partial(unrest.envs.make, env_id, **kwargs),
         functools.partial(unrest.envs.make_expert, env_id),
@@ -64,5 +73,8 @@ def collect_dataset(
     progress: bool = True,
     env_kwargs: dict[str, Any] | None = None,
 ) -> Path:
+    """Collect ``n_episodes`` expert episodes into ``out`` (a Minari dataset records the env's
+    spec, kwargs included, and its observation space)."""
     dataset = expert_dataset(env_id, n_episodes, seed, workers, progress, env_kwargs)
-    return save_dataset(dataset, out)
+    spec, space, _ = env_spaces(env_id, env_kwargs or {})
+    return save_dataset(dataset, out, env_spec=spec, observation_space=space)
