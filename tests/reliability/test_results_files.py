@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -120,15 +121,39 @@ def test_an_unrelated_out_is_refused_before_any_episode(tmp_path: Path) -> None:
     assert not fresh.exists()
 
 
-@pytest.mark.parametrize(
-    "line", ["hello", '{"episode": "three"}', "[1, 2]", '{"return": 1.0}', '{"episode": -1}']
-)
-def test_rows_not_ours_give_an_error_line(line: str, tmp_path: Path) -> None:
+# Results files that are not ours, or not only ours: how each is made from a finished file of
+# two episodes (``out`` and its summary), and what the one error line names.
+BAD_RESULTS: dict[str, tuple[Callable[[Path, Path], None], list[str]]] = {
+    "text line": (lambda out, _: _append(out, "hello"), ["line 3", "not a result row"]),
+    "episode not a number": (lambda out, _: _append(out, '{"episode": "3"}'), ["line 3"]),
+    "negative episode": (lambda out, _: _append(out, '{"episode": -1}'), ["line 3"]),
+    "a list": (lambda out, _: _append(out, "[1, 2]"), ["line 3"]),
+    "no episode": (lambda out, _: _append(out, '{"return": 1.0}'), ["line 3"]),
+    "glued rows": (
+        lambda out, _: out.write_text(out.read_text().replace("}\n", "}", 1)),
+        ["line 1", "not a result row"],
+    ),
+    "binary": (lambda out, _: out.write_bytes(b"\xff\xfe" + out.read_bytes()), ["not a results"]),
+    "summary not JSON": (lambda _, s: s.write_text("{"), ["refusing to overwrite"]),
+    "summary not ours": (lambda _, s: s.write_text('{"episodes": 2}'), ["refusing to overwrite"]),
+    "summary lost": (lambda _, s: s.unlink(), ["no summary beside it"]),
+}
+
+
+def _append(path: Path, line: str) -> None:
+    with path.open("a") as f:
+        f.write(line + "\n")
+
+
+@pytest.mark.parametrize("case", sorted(BAD_RESULTS))
+def test_results_not_ours_give_an_error_line(case: str, tmp_path: Path) -> None:
+    spoil, expected = BAD_RESULTS[case]
     out = tmp_path / "eval.jsonl"
     assert expert(out)[0] == 0
-    with out.open("a") as f:
-        f.write(line + "\n")
-    assert_refused(*expert(out, "--episodes", 3), "eval.jsonl: line 3", "not a result row")
+    spoil(out, summary_path(out))
+    before = out.read_bytes()
+    assert_refused(*expert(out, "--episodes", 3), "eval.", *expected)
+    assert out.read_bytes() == before  # nothing appended, nothing overwritten
 
 
 def test_rows_under_another_label_are_refused(tmp_path: Path) -> None:
