@@ -6,6 +6,7 @@ import json
 import re
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -90,19 +91,22 @@ def test_a_run_whose_weights_changed_is_refused(runs: tuple[Path, Path], tmp_pat
         weights.write_bytes(saved)
 
 
-def test_env_kwargs_are_part_of_the_setting(tmp_path: Path) -> None:
+@pytest.mark.parametrize(
+    "first, then, differs",
+    [
+        ({}, {"env_kwargs": {"p_aggressive": 0.3}}, "env_kwargs.p_aggressive"),
+        # as the benchmark labels its rows: another entry's rows in the file
+        ({"label": {"entry": "a"}}, {"label": {"entry": "b"}}, 'label.entry "a" -> "b"'),
+    ],
+)
+def test_env_kwargs_and_labels_are_part_of_the_setting(
+    first: dict[str, Any], then: dict[str, Any], differs: str, tmp_path: Path
+) -> None:
     out = tmp_path / "eval.jsonl"
-    evaluate(ENV, ExpertPolicy(), episodes=1, seed=0, out=out, n_envs=1, progress=False)
-    with pytest.raises(ResultsError, match="env_kwargs"):
-        evaluate(
-            ENV,
-            ExpertPolicy(),
-            episodes=1,
-            seed=0,
-            out=out,
-            env_kwargs={"p_aggressive": 0.3},
-            progress=False,
-        )
+    common: dict[str, Any] = {"episodes": 1, "seed": 0, "out": out, "progress": False}
+    evaluate(ENV, ExpertPolicy(), **common, **first)
+    with pytest.raises(ResultsError, match=re.escape(differs)):
+        evaluate(ENV, ExpertPolicy(), **common, **then)
 
 
 def test_an_unrelated_out_is_refused_before_any_episode(tmp_path: Path) -> None:
@@ -154,19 +158,3 @@ def test_results_not_ours_give_an_error_line(case: str, tmp_path: Path) -> None:
     before = out.read_bytes()
     assert_refused(*expert(out, "--episodes", 3), "eval.", *expected)
     assert out.read_bytes() == before  # nothing appended, nothing overwritten
-
-
-def test_rows_under_another_label_are_refused(tmp_path: Path) -> None:
-    """As the benchmark labels its rows: another entry's rows in the file are refused."""
-    out = tmp_path / "eval.jsonl"
-    evaluate(ENV, ExpertPolicy(), episodes=1, seed=0, out=out, label={"entry": "a"}, progress=False)
-    with pytest.raises(ResultsError, match=re.escape('label.entry "a" -> "b"')):
-        evaluate(
-            ENV,
-            ExpertPolicy(),
-            episodes=1,
-            seed=0,
-            out=out,
-            label={"entry": "b"},
-            progress=False,
-        )
