@@ -166,7 +166,7 @@ MethodOpt = Annotated[
     typer.Option(
         "--method",
         help="unrest, dt (global return-to-go), bc (no return token), or the offline-RL "
-        "baselines marwil, iql, cql",
+        "baselines marwil, iql, cql, and esper (DT on ESPER's expected-return labels)",
     ),
 ]
 PresetOpt = Annotated[
@@ -313,7 +313,8 @@ _fit_command(
     "fit",
     None,
     "Run every stage of a method on a dataset (unrest: returns, uncertainty, policy, "
-    "truncated, predictor; dt and bc: policy; marwil, iql, cql: baseline).",
+    "truncated, predictor; dt and bc: policy; marwil, iql, cql: baseline; esper: esper, "
+    "policy).",
 )
 for _stage, _doc in (
     ("returns", "Train the return-transformer ensembles A and S (stage 1)."),

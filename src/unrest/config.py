@@ -384,9 +384,36 @@ class CQLConfig:
     )
 
 
-Method = Literal["unrest", "dt", "bc", "marwil", "iql", "cql"]
+@dataclass(frozen=True)
+class EsperConfig:
+    """ESPER's clustering and return labels (Paster, McIlraith & Ba, NeurIPS 2022,
+    https://arxiv.org/abs/2205.15967); its policy is the decision model of ``policy``.
+
+    Defaults: the paper's loss weights (action 1.0, adversary 1.0, Sec. 4); sizes are ours,
+    for CPU (``unrest.baselines.esper`` lists every deviation).
+    """
+
+    train: TrainConfig = option(
+        TrainConfig(lr=1e-3, batch_size=32, warmup_steps=0, grad_clip=1.0, steps=2000),
+        "optimisation of each of its two stages (clusters, then return labels); batch_size "
+        "counts whole episodes (our CPU sizes)",
+    )
+    n_clusters: int = option(8, "clusters K of the discrete assignment (paper: 4-8)", ge=2)
+    hidden: tuple[int, ...] = option((128, 128), f"{HIDDEN_HELP} (ours)")
+    encoder_width: int = option(128, "width of the trajectory encoder's GRU (ours)", ge=1)
+    action_weight: float = option(
+        1.0, "weight of the clusters' behaviour-cloning term (paper: 1.0)", ge=0.0
+    )
+    adversary_weight: float = option(
+        1.0,
+        "weight with which the clusters maximise the adversary's dynamics loss (paper: 1.0)",
+        ge=0.0,
+    )
+
+
+Method = Literal["unrest", "dt", "bc", "marwil", "iql", "cql", "esper"]
 # The FitConfig sections holding a trained model's ``train: TrainConfig``.
-TRAINED_MODELS = ("returns", "policy", "truncated", "marwil", "iql", "cql")
+TRAINED_MODELS = ("returns", "policy", "truncated", "marwil", "iql", "cql", "esper")
 
 
 @dataclass(frozen=True)
@@ -396,7 +423,7 @@ class FitConfig:
     method: Method = option(
         "unrest",
         "unrest, dt (global return-to-go), bc (no return token), or the offline-RL baselines "
-        "marwil, iql, cql",
+        "marwil, iql, cql, and esper (a decision model on ESPER's expected-return labels)",
     )
     seed: int = option(0, "seed of every random choice (weights, batches, dropout, masks)")
     device: str = option("auto", "torch device: auto (cuda when present), cpu, cuda, cuda:1 ...")
@@ -409,6 +436,7 @@ class FitConfig:
     marwil: MarwilConfig = option(MarwilConfig(), "MARWIL baseline")
     iql: IQLConfig = option(IQLConfig(), "IQL baseline")
     cql: CQLConfig = option(CQLConfig(), "CQL baseline")
+    esper: EsperConfig = option(EsperConfig(), "ESPER's clusters and return labels")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -430,6 +458,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "policy": {"gpt": _TINY_GPT, "train": _TINY_TRAIN},
         "truncated": {"gpt": _TINY_GPT, "train": _TINY_TRAIN},
         "predictor": {"network_steps": 300},
+        "esper": {"train": _TINY_TRAIN, "hidden": [32, 32], "encoder_width": 32},
     },
 }
 

@@ -14,6 +14,7 @@ the diagnostics and the evaluation read it through this module. Layout::
     RUN/truncated/truncated      R^h_phi
     RUN/predictor/               u_psi
     RUN/baseline/METHOD          a MARWIL, IQL or CQL model
+    RUN/esper/{clusters,returns} ESPER's stages 1-2; esper/labels.npz its per-step labels
 
 Layer: above ``data``, ``models`` and ``uncertainty``, below ``planning``.
 """
@@ -44,6 +45,7 @@ STAGES: dict[str, tuple[str, ...]] = {
     "marwil": ("baseline",),
     "iql": ("baseline",),
     "cql": ("baseline",),
+    "esper": ("esper", "policy"),
 }
 """The stages of each method, in the order they run."""
 
@@ -129,12 +131,15 @@ def stage_config(config: FitConfig, stage: str) -> dict[str, Any]:
         "uncertainty": ["returns", "segmentation"],
         "policy": ["returns", "segmentation", "policy"]
         if config.method == "unrest"
+        else ["esper", "policy"]
+        if config.method == "esper"
         else ["policy"],
         "truncated": ["truncated", "segmentation"]
         if config.truncated.targets == "windows"
         else ["returns", "truncated", "segmentation"],
         "predictor": ["returns", "segmentation", "predictor"],
         "baseline": [str(config.method)],
+        "esper": ["esper"],
     }[stage]
     return {**common, **{p: full[p] for p in parts}}
 
@@ -217,6 +222,11 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
 def load_labels(run_dir: Path) -> dict[str, np.ndarray]:
     """``uncertainty/labels.npz``: u_t, the ensembles' moments and the segmentation, [N] each."""
     return load_npz(Path(run_dir) / "uncertainty" / "labels.npz")
+
+
+def load_esper_labels(run_dir: Path) -> dict[str, np.ndarray]:
+    """``esper/labels.npz``: every step's ESPER cluster and expected-return label, [N] each."""
+    return load_npz(Path(run_dir) / "esper" / "labels.npz")
 
 
 def run_eps(run_dir: Path) -> float:

@@ -5,6 +5,8 @@ Stages by method (each in its own sub-directory of the run directory):
 * unrest: ``returns`` (ensembles A and S) -> ``uncertainty`` (u_t and segmentation) ->
   ``policy`` (decision transformer) -> ``truncated`` (R^h predictor) -> ``predictor`` (u_psi)
 * dt: ``policy`` on the global return-to-go;  bc: ``policy`` with no return token.
+* esper: ``esper`` (clusters and expected-return labels, ``unrest.baselines.esper``) ->
+  ``policy``, a DT on those labels in place of the return-to-go.
 
 A stage is finished when its ``done.json`` exists; re-running ``fit`` skips finished stages
 and resumes an unfinished one from its last checkpoint. A stage refuses to continue in a
@@ -24,6 +26,7 @@ import numpy as np
 import torch
 
 from unrest.baselines import BASELINE_CONFIGS, fit_baseline
+from unrest.baselines.esper import fit_esper
 from unrest.config import FitConfig, to_dict
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, pack, timestep_quantiles
@@ -48,6 +51,7 @@ from unrest.runs import (
     finish_stage,
     global_condition,
     is_finished,
+    load_esper_labels,
     load_labels,
     load_return_model,
     run_eps,
@@ -233,7 +237,13 @@ def stage_uncertainty(ctx: FitContext) -> dict[str, Any]:
 
 
 def policy_condition(method: str) -> Condition:
-    return {"unrest": "segmented", "dt": "return_to_go", "bc": "none"}[method]  # type: ignore[return-value]
+    conditions = {
+        "unrest": "segmented",
+        "dt": "return_to_go",
+        "bc": "none",
+        "esper": "return_to_go",
+    }
+    return conditions[method]  # type: ignore[return-value]
 
 
 def decision_spec(ctx: FitContext, condition: Condition, labels: StepLabels) -> DecisionSpec:
@@ -271,6 +281,9 @@ def step_labels(ctx: FitContext) -> StepLabels:
     global_return = ctx.packed.returns(1.0)
     discounted = ctx.packed.returns(ctx.config.returns.discount)
     p = ctx.config.policy
+    if ctx.config.method == "esper":  # the expected-return labels stand in for R_t
+        expected = load_esper_labels(ctx.run_dir)["expected_return"]
+        return StepLabels(discounted, expected, expected)
     if ctx.config.method != "unrest":
         return StepLabels(discounted, global_return, global_return)
     labels = load_labels(ctx.run_dir)
@@ -526,6 +539,22 @@ def stage_baseline(ctx: FitContext) -> dict[str, Any]:
     )
 
 
+def stage_esper(ctx: FitContext) -> dict[str, Any]:
+    """ESPER's clusters and expected-return labels (``unrest.baselines.esper``)."""
+    directory = ctx.stage_dir("esper")
+    summary, arrays = fit_esper(
+        ctx.dataset,
+        ctx.packed,
+        ctx.config.esper,
+        directory,
+        seed=ctx.config.seed,
+        device=ctx.device,
+        progress=ctx.progress,
+    )
+    save_npz(directory / "labels.npz", arrays)
+    return summary
+
+
 _STAGE_FUNCS: dict[str, Callable[[FitContext], dict[str, Any]]] = {
     "returns": stage_returns,
     "uncertainty": stage_uncertainty,
@@ -533,6 +562,7 @@ _STAGE_FUNCS: dict[str, Callable[[FitContext], dict[str, Any]]] = {
     "truncated": stage_truncated,
     "predictor": stage_predictor,
     "baseline": stage_baseline,
+    "esper": stage_esper,
 }
 
 
@@ -549,6 +579,8 @@ def training_plan(config: FitConfig, n_samples: int) -> dict[str, tuple[int, int
     }
     if config.method in BASELINE_CONFIGS:
         trained["baseline"] = getattr(config, config.method).train
+    if config.method == "esper":  # each of its two trainings (clusters, labels)
+        trained["esper"] = config.esper.train
     plan = {
         stage: (derived_steps(cfg, n_samples), derived_steps(replace(cfg, max_steps=0), n_samples))
         for stage, cfg in trained.items()

@@ -1,4 +1,7 @@
-"""A planner from a fitted run directory (UNREST, DT or BC), read through ``unrest.runs``."""
+"""A planner from a fitted run directory (UNREST, DT, BC or ESPER), read through ``unrest.runs``.
+
+ESPER's policy is a DT on expected-return labels, so it is planned as DT (its target counted
+down), from the largest label at t = 0 unless a target is given."""
 
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ from unrest.runs import (
     read_data_document,
     require_finished,
     run_config,
+    stage_summary,
 )
 from unrest.uncertainty.predictors import load_predictor
 
@@ -63,13 +67,17 @@ def load_batch_planner(
             default_hold = int(read_json(run / "predictor" / "done.json").get("hold", fallback))
         if (run / "policy" / "policy_uncertain.json").is_file():
             uncertain_policy = load_decision_model(run / "policy", "policy_uncertain", dev)
+    esper = config.method == "esper"
+    default_target = (
+        stage_summary(run, "esper")["default_target"] if esper else data_doc["max_episode_return"]
+    )
     return BatchPlanner(
-        config.method,
+        "dt" if esper else config.method,
         policy,
         norm,
         spec,
         planner_cfg,
-        default_target=float(data_doc["max_episode_return"]),
+        default_target=float(default_target),
         n_envs=n_envs,
         truncated=truncated,
         predictor=predictor,
