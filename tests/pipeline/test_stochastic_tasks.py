@@ -57,17 +57,21 @@ def test_uncertainty_lands_where_the_hidden_outcome_is_revealed(
     assert at_reveal > 5 * elsewhere, (at_reveal, elsewhere)
 
 
-def dt_expected_return(env_id: str, episodes: int, target: float, tmp_path: Path) -> float:
-    """DT's mean return over 200 episodes, sampling its action as the published results do."""
+def dt_expected_return(
+    env_id: str, episodes: int, target: float | None, tmp_path: Path, method: str = "dt"
+) -> float:
+    """DT's (or ESPER's) mean return over 200 episodes, sampling its action as the published
+    results do; ``target`` None is the run's default target."""
     dataset = expert_dataset(env_id, episodes, seed=0, progress=False)
-    config = replace(tiny("policy.train.lr=3e-3", steps=500), method="dt")
-    fit(config, dataset, tmp_path / "dt", progress=False)
+    config = replace(tiny("policy.train.lr=3e-3", steps=500), method=method)
+    fit(config, dataset, tmp_path / method, progress=False)
+    targets = {} if target is None else {"target_return": target}
     summary = evaluate(
         env_id,
-        run_policy(tmp_path / "dt", target_return=target, deterministic=False),
+        run_policy(tmp_path / method, deterministic=False, **targets),
         episodes=200,
         seed=100,
-        out=tmp_path / "eval.jsonl",
+        out=tmp_path / f"{method}.jsonl",
         n_envs=50,
         progress=False,
     )
@@ -79,6 +83,18 @@ def test_dt_conditioned_on_a_lucky_return_gambles_on_gambling(tmp_path: Path) ->
     # for R = 5 gambles and expects -5, where the safe action would give +1.
     value = dt_expected_return("unrest/Gambling-v0", 600, 5.0, tmp_path)
     assert -7.0 < value < -3.0, value
+
+
+@pytest.mark.slow
+def test_esper_at_its_best_expected_return_takes_the_safe_action_on_gambling(
+    tmp_path: Path,
+) -> None:
+    # ESPER's headline (Sec. 5.1): its labels are the expected returns of each behaviour, the
+    # best is the safe action's +1, and a DT conditioned on it gets +1 where DT at R = 5 gets -5.
+    dt = dt_expected_return("unrest/Gambling-v0", 600, 5.0, tmp_path)
+    esper = dt_expected_return("unrest/Gambling-v0", 600, None, tmp_path, method="esper")
+    print(f"Gambling, 600 episodes: ESPER at its best label {esper:+.2f}, DT at R = 5 {dt:+.2f}")
+    assert esper > 0.3 and dt < -3.0, (esper, dt)
 
 
 def test_dt_conditioned_on_success_is_stuck_at_half_on_the_bandit(tmp_path: Path) -> None:
