@@ -13,6 +13,8 @@ Resumable: finished fits and episodes are skipped. ``--label`` names a row (e.g.
 task directory stay in its table.
 
     python scripts/sanity.py --tasks gambling bandit toy --methods bc dt unrest --out results/sanity
+
+Any method of ``unrest fit`` runs the same way, e.g. ``--methods esper``.
 """
 
 from __future__ import annotations
@@ -87,7 +89,8 @@ def evaluate_run(task: str, method: str, run: Path, seed: int, out: Path, episod
 
     spec = TASKS[task]
     overrides: dict[str, Any] = {"deterministic": not spec["sample"]}
-    # The published target R conditions DT; UNREST's one-hot takes its own default target.
+    # The published target R conditions DT; UNREST's one-hot and ESPER take their own default
+    # targets (ESPER's: its largest expected-return label at t = 0, the paper's test).
     if spec["target"] is not None and method == "dt":
         overrides["target_return"] = spec["target"]
     from unrest.planning import load_batch_planner

@@ -396,11 +396,17 @@ class EsperConfig:
     train: TrainConfig = option(
         TrainConfig(lr=1e-3, batch_size=32, warmup_steps=0, grad_clip=1.0, steps=2000),
         "optimisation of each of its two stages (clusters, then return labels); batch_size "
-        "counts whole episodes (our CPU sizes)",
+        "counts episode segments (our CPU sizes)",
     )
     n_clusters: int = option(8, "clusters K of the discrete assignment (paper: 4-8)", ge=2)
     hidden: tuple[int, ...] = option((128, 128), f"{HIDDEN_HELP} (ours)")
     encoder_width: int = option(128, "width of the trajectory encoder's GRU (ours)", ge=1)
+    segment: int = option(
+        64,
+        "longest stretch of an episode the encoder reads: longer episodes are cut into segments "
+        "of this many steps (ours, for CPU; the paper reads whole trajectories)",
+        ge=1,
+    )
     action_weight: float = option(
         1.0, "weight of the clusters' behaviour-cloning term (paper: 1.0)", ge=0.0
     )

@@ -101,7 +101,7 @@ def test_fit_save_load_gives_the_same_labels(tmp_path: Path, kind: str) -> None:
     assert summary["steps"] == [5, 5] and sum(summary["cluster_sizes"]) == packed.n_steps
     assert not (tmp_path / "checkpoints" / "clusters").exists()
     clusters, head = load_esper(tmp_path, CPU)
-    assigned = assign_all(clusters, EpisodeSampler(dataset, packed, CPU), packed.n_steps)
+    assigned = assign_all(clusters, EpisodeSampler(dataset, packed, 64, CPU), packed.n_steps)
     np.testing.assert_array_equal(assigned, arrays["cluster"])
     labels = expected_returns(head, packed, assigned, CPU)
     np.testing.assert_array_equal(labels, arrays["expected_return"])
@@ -121,6 +121,14 @@ def test_a_fitted_run_plans_as_dt_from_its_best_label(tmp_path: Path) -> None:
         planner.reset()
     np.testing.assert_array_equal(first.act(obs, np.zeros(4)), second.act(obs, np.zeros(4)))
     assert first.default_target == results["esper"]["default_target"]
+
+
+def test_long_episodes_are_read_in_segments() -> None:
+    dataset = two_step("box")
+    packed = pack(dataset)
+    whole, cut = (EpisodeSampler(dataset, packed, n, CPU) for n in (64, 1))
+    assert whole.n_episodes == dataset.n_episodes and set(whole.lengths) == {2}
+    assert cut.n_episodes == packed.n_steps and set(cut.lengths) == {1}
 
 
 def test_config_has_help_and_round_trips() -> None:

@@ -28,10 +28,14 @@ Deviations from the paper (all for a small, CPU-sized implementation):
 * Adversary (Sec. 4.1): one MLP regressing (s_{t+1}, r_t) by MSE (a Gaussian with unit
   variance), not a likelihood model; a second MLP from (s_t, a_t) alone is trained beside it
   so that the summary reports the adversary's gain from c (the paper does not need it).
+* Long episodes (Sec. 4.1): the encoder reads segments of at most ``segment`` steps (an
+  episode cut from its start), so c_t summarises at most that many future steps; a backward
+  GRU over a town episode of ~800 steps took seconds per batch on a CPU. Gambling's and the
+  bandits' episodes are whole.
 * Training (App. B): both players in one loss and one AdamW step (the adversary's term on
   detached clusters, the encoder's on detached adversary weights), not alternating
   optimisers; a fixed number of steps per stage, the same ``TrainConfig`` for both stages;
-  batches of whole episodes.
+  batches of segments.
 * Return labels (Sec. 4.2): one MSE regression on (s_t, c_t) in units of the data's return
   scale, undiscounted, as DT's returns-to-go.
 """
@@ -55,7 +59,7 @@ from unrest.engine.checkpoint import load_model_document, load_weights, save_mod
 from unrest.engine.trainer import LossFn, TrainResult, clear_checkpoints, train
 
 # ---------------------------------------------------------------------------------------------
-# Batches of whole episodes, each stored backward in time (the encoder's reading order)
+# Batches of episode segments, each stored backward in time (the encoder's reading order)
 
 
 @dataclass
@@ -72,14 +76,20 @@ class EpisodeBatch:
 
 
 class EpisodeSampler:
-    """Whole episodes of the packed data, padded and reversed; arrays move to the device once."""
+    """Episode segments of the packed data, padded and reversed; arrays move to the device
+    once. A segment is a whole episode unless the episode is longer than ``segment`` steps."""
 
-    def __init__(self, dataset: EpisodeDataset, packed: PackedDataset, device: torch.device):
+    def __init__(
+        self, dataset: EpisodeDataset, packed: PackedDataset, segment: int, device: torch.device
+    ) -> None:
         tr = transitions(dataset, packed)
         scale = packed.norm.return_scale
         self.device = device
-        self.starts = np.flatnonzero(np.diff(packed.episode_id, prepend=-1))  # [E]
-        self.lengths = packed.episode_end[self.starts] - self.starts  # [E]
+        # Episodes cut into segments of at most ``segment`` steps from their start: [E'] each.
+        steps = np.arange(packed.n_steps)
+        self.starts = np.flatnonzero((steps - packed.episode_start) % segment == 0)
+        self.lengths = np.minimum(self.starts + segment, packed.episode_end[self.starts])
+        self.lengths -= self.starts
 
         def t(a: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(a)).to(device)
@@ -222,7 +232,7 @@ def build_esper(
     torch.manual_seed(seed)
     clusters = EsperClusters(dataset.obs_dim, dataset.action_spec, config).to(device)
     head = ReturnHead(dataset.obs_dim, config).to(device)
-    sampler = EpisodeSampler(dataset, packed, device)
+    sampler = EpisodeSampler(dataset, packed, config.segment, device)
 
     def cluster_loss(rng: np.random.Generator) -> torch.Tensor:
         return clusters.loss(sampler.sample(rng, config.train.batch_size))
@@ -231,7 +241,7 @@ def build_esper(
 
 
 def assign_all(clusters: EsperClusters, sampler: EpisodeSampler, n_steps: int) -> np.ndarray:
-    """[N] int64: every step's cluster, whole episodes at a time."""
+    """[N] int64: every step's cluster, whole segments at a time."""
     out = np.zeros(n_steps, np.int64)
     was_training = clusters.training
     clusters.eval()

@@ -101,6 +101,7 @@ ENTRIES = (
     Entry("CQL", "cql", "main"),
     Entry("IQL", "iql", "main"),
     Entry("DT", "dt", "main"),
+    Entry("ESPER", "esper", "main"),
     Entry("UNREST", "unrest", "main"),
     Entry("w/o global-return embedding", "unrest", "ablation",
           ("policy.use_global_return=false",), base="UNREST"),
