@@ -65,6 +65,10 @@ register_all()
 
 
 def make(env_id: str, **kwargs: Any) -> gym.Env:
-    """``gym.make`` after registering our ids: a picklable factory for worker processes."""
+    """``gym.make`` after registering our ids: a picklable factory for worker processes.
+    An unknown id is a KeyError (a user error, one line) naming the ids unrest ships."""
     register_all()
-    return gym.make(env_id, **kwargs)
+    try:
+        return gym.make(env_id, **kwargs)
+    except gym.error.UnregisteredEnv as e:
+        raise KeyError(f"unknown env {env_id!r} ({e}); unrest's envs: {', '.join(_ENVS)}") from e

@@ -10,6 +10,9 @@ so that one pool serves a whole benchmark. The parent:
   SUMO process killed under it) or that sent nothing for ``episode_timeout`` seconds;
 * charges one attempt to every episode that worker had in flight, or to the one episode whose
   step raised; an episode is retried once and then recorded as failed with the reason;
+* raises, in this process, the error of a worker that cannot build its env or policy (an
+  unknown env, a bad planner override, corrupt weights): no episode of that setting could
+  run, so the command fails at once as it does with ``workers=0``;
 * writes each result as it arrives, so a finished episode is never lost, whatever happens
   to the workers afterwards.
 
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import pickle
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -42,6 +46,16 @@ def _close(envs: Sequence[gym.Env]) -> None:
             env.close()
 
 
+def _picklable(error: Exception) -> Exception:
+    """``error`` itself when it survives the pipe (a ConfigError, a CheckpointError: the
+    parent raises the very error ``--workers 0`` would), else a RuntimeError naming it."""
+    try:
+        pickle.loads(pickle.dumps(error))
+    except Exception:
+        return RuntimeError(f"{type(error).__name__}: {error}")
+    return error
+
+
 def _worker_main(conn: Connection, n_envs: int) -> None:
     # One worker per core: more intra-op threads would only oversubscribe the cores, which
     # slows small models by an order of magnitude (measured: 0.26 s vs 3.2 s per step).
@@ -59,13 +73,17 @@ def _worker_main(conn: Connection, n_envs: int) -> None:
         batch: list[Job] | None = conn.recv()
         if batch is None:
             break
+        if batch[0].setting != setting or built is None:
+            if built is not None:
+                _close(built[0])
+                built, setting = None, None
+            try:
+                built = batch[0].setting.build(n_envs)
+            except Exception as e:  # no episode can run: the parent raises it
+                conn.send(("setup", _picklable(e)))
+                continue
+            setting = batch[0].setting
         try:
-            if batch[0].setting != setting or built is None:
-                if built is not None:
-                    _close(built[0])
-                    built = None
-                setting = batch[0].setting
-                built = setting.build(n_envs)
             run_group(
                 setting,
                 batch,
@@ -141,6 +159,7 @@ def run_in_workers(
                     w.conn.send(batch)
             wait([w.conn for w in pool] + [w.process.sentinel for w in pool], timeout=0.5)
             for i, w in enumerate(pool):
+                setup_error: Exception | None = None
                 with contextlib.suppress(EOFError, OSError):
                     while w.conn.poll():
                         kind, payload = w.conn.recv()
@@ -150,6 +169,8 @@ def run_in_workers(
                         elif kind == "result":
                             job = w.in_flight.pop(int(payload["episode"]))
                             on_result(job, payload)
+                        elif kind == "setup":
+                            setup_error = payload
                         elif kind == "error":
                             episode, message, _trace = payload
                             if episode in w.in_flight:
@@ -158,6 +179,10 @@ def run_in_workers(
                             pending[:0] = list(w.in_flight.values())
                             w.in_flight.clear()
                             w.setting = None
+                if setup_error is not None:
+                    # The env or the policy cannot be built: every episode of the setting
+                    # would fail alike, so nothing is retried and the command ends here.
+                    raise setup_error
                 if not w.process.is_alive():
                     replace(i, f"worker died (exit code {w.process.exitcode})")
                 elif w.in_flight and time.monotonic() - w.last_message > episode_timeout:

@@ -1,0 +1,66 @@
+"""Evaluation whose env or policy cannot be built: the command fails at once, in worker
+processes as in this one, instead of re-queueing the batch forever."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+from typer.testing import CliRunner
+
+from tests.reliability.faulty_env import ZeroPolicy
+from unrest.cli import app
+from unrest.config import ConfigError
+from unrest.evaluation.evaluate import evaluate
+from unrest.rollout import BatchPolicy
+
+ENV_ID = "tests.reliability.faulty_env:unrest-test/Faulty-v0"
+
+
+@dataclass(frozen=True)
+class UnbuildablePolicy:
+    """A recipe that fails as a bad planner override (``--set bogus=1``) does."""
+
+    def __call__(self, env_id: str, envs: Sequence[gym.Env], seed: int) -> BatchPolicy:
+        raise ConfigError("unknown config key 'bogus'")
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_policy_that_cannot_be_built_ends_the_evaluation(tmp_path: Path, workers: int) -> None:
+    with pytest.raises(ConfigError, match="bogus"):
+        evaluate(
+            ENV_ID,
+            UnbuildablePolicy(),
+            episodes=2,
+            seed=0,
+            out=tmp_path / "x.jsonl",
+            workers=workers,
+            n_envs=1,
+            env_kwargs={"marker_dir": str(tmp_path)},
+            progress=False,
+        )
+    assert not (tmp_path / "x.jsonl").exists()
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("workers", ["0", "1"])
+def test_an_unknown_env_is_one_error_line_with_any_workers(tmp_path: Path, workers: str) -> None:
+    args = ["evaluate", "--policy", "expert", "--env", "Nope-v0", "--episodes", "2"]
+    args += ["--workers", workers, "--out", str(tmp_path / "x.jsonl"), "--quiet"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2, result.output
+    assert result.output.startswith("error: unknown env 'Nope-v0'")
+    assert len(result.output.strip().splitlines()) == 1
+
+
+@pytest.mark.timeout(60)
+def test_an_env_that_cannot_be_built_ends_the_evaluation(tmp_path: Path) -> None:
+    with pytest.raises(TypeError):  # the faulty env needs its marker_dir
+        evaluate(
+            ENV_ID, ZeroPolicy(), episodes=2, seed=0, out=tmp_path / "x.jsonl", workers=1,
+            n_envs=1, progress=False,
+        )  # fmt: skip
