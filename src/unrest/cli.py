@@ -34,9 +34,18 @@ CONFIG_EPILOG = "Configuration keys for --set KEY=VALUE and --config FILE:\n\n" 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from unrest.data.episode import DataError
     from unrest.engine.checkpoint import CheckpointError
+    from unrest.files import UnsafePathError
     from unrest.runs import RunDirError
 
-    return (ConfigError, DataError, CheckpointError, RunDirError, FileNotFoundError, KeyError)
+    return (
+        ConfigError,
+        DataError,
+        CheckpointError,
+        RunDirError,
+        UnsafePathError,
+        FileNotFoundError,
+        KeyError,
+    )
 
 
 def _guard(fn: Callable[..., Any]) -> Callable[..., Any]:

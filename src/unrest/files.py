@@ -19,6 +19,26 @@ class CheckpointError(RuntimeError):
     """A checkpoint is missing, corrupt, of another format version, or not safetensors."""
 
 
+class UnsafePathError(RuntimeError):
+    """A path inside a directory unrest owns is a symbolic link: writing or pruning through
+    it would reach files outside that directory."""
+
+
+def refuse_links(root: Path, path: Path) -> Path:
+    """``path`` (``root`` or below it), after checking that no part of it below ``root`` is a
+    symbolic link. Run directories are pruned (old checkpoints, finished stages' checkpoint
+    folders), so a link inside one would delete or overwrite the files it points to."""
+    node = root
+    for part in path.relative_to(root).parts:
+        node = node / part
+        if node.is_symlink():
+            raise UnsafePathError(
+                f"{node} is a symbolic link (to {os.readlink(node)}); unrest never writes or "
+                f"deletes through a link out of {root}: replace it with a plain directory"
+            )
+    return path
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """A temporary sibling of ``path`` for the block to write; renamed over ``path`` when the

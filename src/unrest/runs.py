@@ -32,7 +32,7 @@ from unrest.config import FitConfig, GPTConfig, PolicyConfig, from_dict, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset
 from unrest.engine.checkpoint import load_model_document, load_weights
-from unrest.files import atomic_write_bytes, atomic_write_json, read_json
+from unrest.files import atomic_write_bytes, atomic_write_json, read_json, refuse_links
 from unrest.models.decision import DecisionSpec, DecisionTransformer
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 
@@ -150,8 +150,9 @@ def require_finished(run_dir: Path, stages: tuple[str, ...]) -> None:
 
 
 def begin_stage(run_dir: Path, config: FitConfig, stage: str) -> bool:
-    """True when the stage must run; refuses a directory made with another configuration."""
-    directory = run_dir / stage
+    """True when the stage must run; refuses a directory made with another configuration,
+    and a stage directory that is a symbolic link (its checkpoints are pruned)."""
+    directory = refuse_links(run_dir, run_dir / stage)
     wanted = stage_config(config, stage)
     config_path = directory / "config.json"
     if config_path.is_file():

@@ -27,7 +27,7 @@ from tqdm.auto import tqdm
 
 from unrest.config import TrainConfig
 from unrest.engine.checkpoint import load_tensors, save_tensors
-from unrest.files import atomic_write_json, read_json
+from unrest.files import atomic_write_json, read_json, refuse_links
 from unrest.threads import apply_thread_policy, training_work
 
 LossFn = Callable[[np.random.Generator], torch.Tensor]
@@ -202,15 +202,16 @@ def train(
     total = derived_steps(cfg, n_samples)
     opt = make_optimizer(module, cfg)
     sched = warmup_scheduler(opt, cfg.warmup_steps)
-    ckpts = Checkpoints(work_dir / "checkpoints" / name)
+    ckpts = Checkpoints(refuse_links(work_dir, work_dir / "checkpoints" / name))
     start = ckpts.restore(module, opt, sched, device)
-    log_path = work_dir / "logs" / f"{name}.csv"
+    log_path = refuse_links(work_dir, work_dir / "logs" / f"{name}.csv")
     log_path.parent.mkdir(parents=True, exist_ok=True)
     _trim_csv(log_path, start)
     new_log = not log_path.is_file()
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(str(work_dir / "tensorboard" / name), purge_step=start)
+    tensorboard = refuse_links(work_dir, work_dir / "tensorboard" / name)
+    writer = SummaryWriter(str(tensorboard), purge_step=start)
     t0 = time.perf_counter()
     loss_value = float("nan")
     module.train()
@@ -264,4 +265,4 @@ def train(
 
 
 def clear_checkpoints(work_dir: Path, name: str) -> None:
-    shutil.rmtree(work_dir / "checkpoints" / name, ignore_errors=True)
+    shutil.rmtree(refuse_links(work_dir, work_dir / "checkpoints" / name), ignore_errors=True)
