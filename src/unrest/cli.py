@@ -209,13 +209,8 @@ def _fit_stages(
 
     cfg = _resolve(method, preset, config, assignments, seed, device, steps)
     dataset = load_dataset(data)
-    ctx = prepare_run(cfg, dataset, out, progress=not quiet)
+    ctx = prepare_run(cfg, dataset, out, progress=not quiet, stages=stages)
     for stage in stages or STAGES[cfg.method]:
-        if stage not in STAGES[cfg.method]:
-            raise ConfigError(
-                f"method {cfg.method!r} has no stage {stage!r}; its stages: "
-                f"{', '.join(STAGES[cfg.method])}"
-            )
         summary = run_stage(ctx, stage)
         typer.echo(f"{stage}: done  {json.dumps(summary, default=str)[:300]}")
 

@@ -83,9 +83,13 @@ def data_document(
     }
 
 
-def write_run_document(run_dir: Path, config: FitConfig, dataset_name: str) -> None:
-    """Write ``run.json``, refusing a directory that holds another method's run."""
-    run_dir.mkdir(parents=True, exist_ok=True)
+def check_run(
+    run_dir: Path, config: FitConfig, data_doc: dict[str, Any], stages: tuple[str, ...]
+) -> None:
+    """Every refusal of fitting ``stages`` of ``config`` into ``run_dir``, checked before
+    anything is written, so that a refused command leaves the directory as it found it: another
+    method's run, other data, a stage made with another configuration, an earlier stage that is
+    neither finished nor about to run, a stage directory that is a symbolic link."""
     run_path = run_dir / "run.json"
     if run_path.is_file():
         found = read_json(run_path)
@@ -94,15 +98,24 @@ def write_run_document(run_dir: Path, config: FitConfig, dataset_name: str) -> N
                 f"{run_dir} holds a {found['config']['method']!r} run, not "
                 f"{config.method!r}; use a new --out directory"
             )
-    atomic_write_json(run_path, _as_json({"config": to_dict(config), "dataset": dataset_name}))
-
-
-def write_data_document(run_dir: Path, doc: dict[str, Any]) -> None:
-    """Write ``data.json``, refusing a run that was fitted on other data."""
     data_path = run_dir / "data.json"
-    if data_path.is_file() and read_json(data_path)["norm"] != _as_json(doc["norm"]):
+    if data_path.is_file() and read_json(data_path)["norm"] != _as_json(data_doc["norm"]):
         raise RunDirError(f"{run_dir} was fitted on other data; use a new --out directory")
-    atomic_write_json(data_path, doc)
+    for stage in STAGES[config.method]:
+        check_stage_config(run_dir, config, stage)
+    for stage in stages:
+        require_earlier(run_dir, config.method, stage, coming=stages[: stages.index(stage)])
+
+
+def write_run_documents(
+    run_dir: Path, config: FitConfig, dataset_name: str, data_doc: dict[str, Any]
+) -> None:
+    """Write ``run.json`` and ``data.json`` (after ``check_run``)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(
+        run_dir / "run.json", _as_json({"config": to_dict(config), "dataset": dataset_name})
+    )
+    atomic_write_json(run_dir / "data.json", data_doc)
 
 
 def run_config(run_dir: Path) -> FitConfig:
@@ -149,20 +162,32 @@ def require_finished(run_dir: Path, stages: tuple[str, ...]) -> None:
             raise RunDirError(f"{run_dir} is not fully fitted: stage {stage!r} is unfinished")
 
 
-def begin_stage(run_dir: Path, config: FitConfig, stage: str) -> bool:
-    """True when the stage must run; refuses a directory made with another configuration,
-    and a stage directory that is a symbolic link (its checkpoints are pruned)."""
+def require_earlier(run_dir: Path, method: str, stage: str, coming: tuple[str, ...] = ()) -> None:
+    """Refuse to run ``stage`` before the stages it reads are finished (or, ``coming``, will
+    have run before it in this command)."""
+    for earlier in STAGES[method][: STAGES[method].index(stage)]:
+        if earlier not in coming and not is_finished(run_dir, earlier):
+            raise RunDirError(f"stage {stage!r} needs stage {earlier!r} to be finished first")
+
+
+def check_stage_config(run_dir: Path, config: FitConfig, stage: str) -> None:
+    """Refuse a stage directory that is a symbolic link (its checkpoints are pruned) or that
+    was made with another configuration."""
     directory = refuse_links(run_dir, run_dir / stage)
-    wanted = stage_config(config, stage)
     config_path = directory / "config.json"
-    if config_path.is_file():
-        if read_json(config_path) != _as_json(wanted):
-            raise RunDirError(
-                f"{directory} was made with a different configuration; use a new --out "
-                "directory or delete this stage to refit it"
-            )
-    else:
-        atomic_write_json(config_path, wanted)
+    if config_path.is_file() and read_json(config_path) != _as_json(stage_config(config, stage)):
+        raise RunDirError(
+            f"{directory} was made with a different configuration; use a new --out "
+            "directory or delete this stage to refit it"
+        )
+
+
+def begin_stage(run_dir: Path, config: FitConfig, stage: str) -> bool:
+    """True when the stage must run; records the configuration it runs with."""
+    check_stage_config(run_dir, config, stage)
+    config_path = run_dir / stage / "config.json"
+    if not config_path.is_file():
+        atomic_write_json(config_path, stage_config(config, stage))
     return not is_finished(run_dir, stage)
 
 

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from unrest.baselines import fit_baseline
-from unrest.config import FitConfig, to_dict
+from unrest.config import ConfigError, FitConfig, to_dict
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, pack, timestep_quantiles
 from unrest.engine.checkpoint import save_model
@@ -44,17 +44,17 @@ from unrest.runs import (
     STAGES,
     RunDirError,
     begin_stage,
+    check_run,
     data_document,
     finish_stage,
     global_condition,
-    is_finished,
     load_labels,
     load_return_model,
+    require_earlier,
     run_eps,
     save_npz,
     stage_summary,
-    write_data_document,
-    write_run_document,
+    write_run_documents,
 )
 from unrest.uncertainty.estimate import label_uncertainty, resolve_threshold
 from unrest.uncertainty.predictors import (
@@ -540,13 +540,25 @@ _STAGE_FUNCS: dict[str, Callable[[FitContext], dict[str, Any]]] = {
 
 
 def prepare_run(
-    config: FitConfig, dataset: EpisodeDataset, run_dir: Path, progress: bool = True
+    config: FitConfig,
+    dataset: EpisodeDataset,
+    run_dir: Path,
+    progress: bool = True,
+    stages: tuple[str, ...] | None = None,
 ) -> FitContext:
-    """Write (or check) ``run.json`` and ``data.json``, and pack the data for the stages."""
-    write_run_document(run_dir, config, dataset.name)
+    """Check that ``stages`` (default: every stage of the method) may run in ``run_dir``, and
+    only then write ``run.json`` and ``data.json``; pack the data for the stages."""
+    order = STAGES[config.method]
+    for stage in stages or ():
+        if stage not in order:
+            raise ConfigError(
+                f"method {config.method!r} has no stage {stage!r}; its stages: {', '.join(order)}"
+            )
     norm = dataset.norm_stats()
     packed = pack(dataset, norm)
-    write_data_document(run_dir, data_document(dataset, norm, packed))
+    doc = data_document(dataset, norm, packed)
+    check_run(run_dir, config, doc, stages or order)
+    write_run_documents(run_dir, config, dataset.name, doc)
     return FitContext(
         config=config,
         run_dir=run_dir,
@@ -559,9 +571,7 @@ def prepare_run(
 
 def run_stage(ctx: FitContext, stage: str) -> dict[str, Any]:
     """Run one stage unless finished; returns its ``done.json`` summary."""
-    for earlier in STAGES[ctx.config.method][: STAGES[ctx.config.method].index(stage)]:
-        if not is_finished(ctx.run_dir, earlier):
-            raise RunDirError(f"stage {stage!r} needs stage {earlier!r} to be finished first")
+    require_earlier(ctx.run_dir, ctx.config.method, stage)
     if begin_stage(ctx.run_dir, ctx.config, stage):
         log.info("stage %s: running", stage)
         summary = _STAGE_FUNCS[stage](ctx)
