@@ -34,7 +34,7 @@ CONFIG_EPILOG = "Configuration keys for --set KEY=VALUE and --config FILE:\n\n" 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from unrest.data.episode import DataError
     from unrest.engine.checkpoint import CheckpointError
-    from unrest.files import UnsafePathError
+    from unrest.files import LockedError, UnsafePathError
     from unrest.runs import RunDirError
 
     return (
@@ -43,6 +43,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         CheckpointError,
         RunDirError,
         UnsafePathError,
+        LockedError,
         FileNotFoundError,
         KeyError,
     )
@@ -204,15 +205,15 @@ def _fit_stages(
     quiet: bool,
 ) -> None:
     from unrest.data.io import load_dataset
-    from unrest.pipeline.fit import prepare_run, run_stage
+    from unrest.pipeline.fit import open_run, run_stage
     from unrest.runs import STAGES
 
     cfg = _resolve(method, preset, config, assignments, seed, device, steps)
     dataset = load_dataset(data)
-    ctx = prepare_run(cfg, dataset, out, progress=not quiet, stages=stages)
-    for stage in stages or STAGES[cfg.method]:
-        summary = run_stage(ctx, stage)
-        typer.echo(f"{stage}: done  {json.dumps(summary, default=str)[:300]}")
+    with open_run(cfg, dataset, out, progress=not quiet, stages=stages) as ctx:
+        for stage in stages or STAGES[cfg.method]:
+            summary = run_stage(ctx, stage)
+            typer.echo(f"{stage}: done  {json.dumps(summary, default=str)[:300]}")
 
 
 def _fit_command(name: str, stages: tuple[str, ...] | None, doc: str) -> None:

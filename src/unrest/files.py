@@ -7,8 +7,11 @@ leaves the previous file intact and never a torn one.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
+import shlex
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -37,6 +40,33 @@ def refuse_links(root: Path, path: Path) -> Path:
                 f"deletes through a link out of {root}: replace it with a plain directory"
             )
     return path
+
+
+class LockedError(RuntimeError):
+    """Another process holds the lock of a run directory or a results file."""
+
+
+@contextlib.contextmanager
+def exclusive_lock(lock_path: Path, what: str) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``lock_path`` for the block, or fail at once naming the
+    process that holds it: two commands writing one run directory or one results file would
+    interleave their writes. The lock file stays (removing it would let a third process lock
+    a fresh file while the second still holds the old one) and records its last holder."""
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = lock_path.read_text().strip() or "another process"
+            raise LockedError(
+                f"{what} is in use by {holder}; wait for it to finish or stop it"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"pid {os.getpid()} ({shlex.join(sys.argv)})\n".encode())
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 @contextlib.contextmanager

@@ -20,6 +20,7 @@ Layer: above ``data``, ``models`` and ``uncertainty``, below ``planning``.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 from pathlib import Path
@@ -32,7 +33,13 @@ from unrest.config import FitConfig, GPTConfig, PolicyConfig, from_dict, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset
 from unrest.engine.checkpoint import load_model_document, load_weights
-from unrest.files import atomic_write_bytes, atomic_write_json, read_json, refuse_links
+from unrest.files import (
+    atomic_write_bytes,
+    atomic_write_json,
+    exclusive_lock,
+    read_json,
+    refuse_links,
+)
 from unrest.models.decision import DecisionSpec, DecisionTransformer
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 
@@ -48,6 +55,10 @@ STAGES: dict[str, tuple[str, ...]] = {
 
 GLOBAL_TARGETS = "global_targets.npz"
 """In ``RUN/policy``: [T, 21] quantiles of the one-hot's global return at each timestep."""
+
+
+RUN_LOCK = ".lock"
+"""In the run directory: the lock a fitting command holds (``lock_run``)."""
 
 
 class RunDirError(RuntimeError):
@@ -105,6 +116,11 @@ def check_run(
         check_stage_config(run_dir, config, stage)
     for stage in stages:
         require_earlier(run_dir, config.method, stage, coming=stages[: stages.index(stage)])
+
+
+def lock_run(run_dir: Path) -> contextlib.AbstractContextManager[None]:
+    """Hold the run directory's lock for the block (``files.exclusive_lock``)."""
+    return exclusive_lock(Path(run_dir) / RUN_LOCK, f"run directory {run_dir}")
 
 
 def write_run_documents(

@@ -12,6 +12,7 @@ rewritten atomically.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 from collections.abc import Sequence
@@ -30,7 +31,7 @@ from unrest.engine.inference import resolve_device
 from unrest.evaluation.jobs import Job, PolicyRecipe, Setting, freeze, run_group
 from unrest.evaluation.ray_executor import run_on_ray
 from unrest.evaluation.workers import run_in_workers
-from unrest.files import atomic_write_json
+from unrest.files import atomic_write_json, exclusive_lock
 from unrest.planning import BatchPlanner, load_batch_planner
 from unrest.rollout import BatchPolicy, EpisodePolicies, Policy
 from unrest.runs import read_data_document, require_finished, run_config
@@ -230,26 +231,34 @@ def evaluate_files(
 ) -> list[dict[str, Any]]:
     """Run the unfinished episodes of every file in one executor (``retry_failed``: the failed
     ones too), then summarise each file (the summary goes beside it); returns the summaries in
-    the order of ``files``."""
-    jobs = [
-        job
-        for f in files
-        for job in plan_jobs(f.setting, f.episodes, f.out, dict(f.label), retry_failed)
-    ]
-    run_jobs(
-        jobs,
-        workers=workers,
-        n_envs=n_envs,
-        episode_timeout=episode_timeout,
-        progress=progress,
-        ray_address=ray_address,
-    )
-    return [
-        summarize_file(
-            f.out, f.episodes, {"env": f.setting.env_id, "seed": f.setting.seed, **dict(f.label)}
+    the order of ``files``. Each file is locked (``FILE.lock`` beside it) for the call: a
+    second command on it fails at once rather than appending the same episodes twice."""
+    with contextlib.ExitStack() as locks:
+        for out in sorted({f.out for f in files}):
+            locks.enter_context(
+                exclusive_lock(out.with_name(out.name + ".lock"), f"results file {out}")
+            )
+        jobs = [
+            job
+            for f in files
+            for job in plan_jobs(f.setting, f.episodes, f.out, dict(f.label), retry_failed)
+        ]
+        run_jobs(
+            jobs,
+            workers=workers,
+            n_envs=n_envs,
+            episode_timeout=episode_timeout,
+            progress=progress,
+            ray_address=ray_address,
         )
-        for f in files
-    ]
+        return [
+            summarize_file(
+                f.out,
+                f.episodes,
+                {"env": f.setting.env_id, "seed": f.setting.seed, **dict(f.label)},
+            )
+            for f in files
+        ]
 
 
 def evaluate(

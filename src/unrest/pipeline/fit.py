@@ -13,9 +13,10 @@ directory made with a different configuration, rather than mixing two runs.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,7 @@ from unrest.runs import (
     global_condition,
     load_labels,
     load_return_model,
+    lock_run,
     require_earlier,
     run_eps,
     save_npz,
@@ -539,15 +541,10 @@ _STAGE_FUNCS: dict[str, Callable[[FitContext], dict[str, Any]]] = {
 # ---------------------------------------------------------------------------------------------
 
 
-def prepare_run(
-    config: FitConfig,
-    dataset: EpisodeDataset,
-    run_dir: Path,
-    progress: bool = True,
-    stages: tuple[str, ...] | None = None,
-) -> FitContext:
-    """Check that ``stages`` (default: every stage of the method) may run in ``run_dir``, and
-    only then write ``run.json`` and ``data.json``; pack the data for the stages."""
+def _checked(
+    config: FitConfig, dataset: EpisodeDataset, run_dir: Path, stages: tuple[str, ...] | None
+) -> tuple[PackedDataset, dict[str, Any]]:
+    """The packed data and ``data.json`` of a run, once every refusal has been checked."""
     order = STAGES[config.method]
     for stage in stages or ():
         if stage not in order:
@@ -558,7 +555,12 @@ def prepare_run(
     packed = pack(dataset, norm)
     doc = data_document(dataset, norm, packed)
     check_run(run_dir, config, doc, stages or order)
-    write_run_documents(run_dir, config, dataset.name, doc)
+    return packed, doc
+
+
+def _context(
+    config: FitConfig, dataset: EpisodeDataset, run_dir: Path, packed: PackedDataset, progress: bool
+) -> FitContext:
     return FitContext(
         config=config,
         run_dir=run_dir,
@@ -567,6 +569,37 @@ def prepare_run(
         device=resolve_device(config.device),
         progress=progress,
     )
+
+
+def prepare_run(
+    config: FitConfig,
+    dataset: EpisodeDataset,
+    run_dir: Path,
+    progress: bool = True,
+    stages: tuple[str, ...] | None = None,
+) -> FitContext:
+    """Check that ``stages`` (default: every stage of the method) may run in ``run_dir``, and
+    only then write ``run.json`` and ``data.json``; pack the data for the stages."""
+    packed, doc = _checked(config, dataset, run_dir, stages)
+    write_run_documents(run_dir, config, dataset.name, doc)
+    return _context(config, dataset, run_dir, packed, progress)
+
+
+@contextlib.contextmanager
+def open_run(
+    config: FitConfig,
+    dataset: EpisodeDataset,
+    run_dir: Path,
+    progress: bool = True,
+    stages: tuple[str, ...] | None = None,
+) -> Iterator[FitContext]:
+    """``prepare_run`` holding the run directory's lock for the block, so that a second
+    command on the directory fails at once, naming this one. The checks run before the lock
+    is taken, so that a refused command creates nothing (not even the lock file), and again
+    under it, in case another command changed the directory meanwhile."""
+    _checked(config, dataset, run_dir, stages)
+    with lock_run(run_dir):
+        yield prepare_run(config, dataset, run_dir, progress, stages)
 
 
 def run_stage(ctx: FitContext, stage: str) -> dict[str, Any]:
@@ -583,5 +616,5 @@ def fit(
     config: FitConfig, dataset: EpisodeDataset, run_dir: Path, progress: bool = True
 ) -> dict[str, dict[str, Any]]:
     """Run every stage of ``config.method``; finished stages are skipped."""
-    ctx = prepare_run(config, dataset, run_dir, progress)
-    return {stage: run_stage(ctx, stage) for stage in STAGES[config.method]}
+    with open_run(config, dataset, run_dir, progress) as ctx:
+        return {stage: run_stage(ctx, stage) for stage in STAGES[config.method]}
