@@ -18,7 +18,14 @@ from typing import Annotated, Any
 
 import typer
 
-from unrest.config import TRAINED_MODELS, ConfigError, FitConfig, field_help, resolve_fit_config
+from unrest.config import (
+    TRAINED_MODELS,
+    ConfigError,
+    FitConfig,
+    field_help,
+    parse_assignment,
+    resolve_fit_config,
+)
 
 app = typer.Typer(
     add_completion=False,
@@ -180,6 +187,22 @@ def _resolve(
     device: str | None,
     steps: int | None,
 ) -> FitConfig:
+    # Keys a flag sets after every --set: a --set of one would be dropped without a word.
+    owned: dict[tuple[str, ...], str] = {
+        ("method",): "--method",
+        ("seed",): "--seed",
+        ("device",): "--device",
+    }
+    if steps:
+        owned.update({(m, "train", "steps"): "--steps" for m in TRAINED_MODELS})
+    for text in assignments or []:
+        parsed = parse_assignment(text)
+        for path, flag in owned.items():
+            node: Any = parsed
+            for part in path:
+                node = node.get(part) if isinstance(node, dict) else None
+            if node is not None:
+                raise ConfigError(f"--set {text}: {'.'.join(path)} is set by {flag}; use {flag}")
     per_model = [f"{m}.train.steps={steps}" for m in TRAINED_MODELS]
     return resolve_fit_config(
         preset,
@@ -341,7 +364,7 @@ def evaluate(
     quiet: QuietOpt = False,
 ) -> None:
     """Evaluate a fitted run (or the env's expert) and write per-episode results."""
-    from unrest.config import deep_update, parse_assignment
+    from unrest.config import deep_update
     from unrest.evaluation.evaluate import ExpertPolicy, run_policy
     from unrest.evaluation.evaluate import evaluate as run_evaluation
     from unrest.evaluation.jobs import PolicyRecipe

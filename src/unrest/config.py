@@ -576,11 +576,21 @@ def parse_assignment(text: str) -> dict[str, Any]:
     return out
 
 
-def deep_update(base: dict[str, Any], update: Mapping[str, Any]) -> dict[str, Any]:
+def deep_update(
+    base: dict[str, Any], update: Mapping[str, Any], prefix: str = ""
+) -> dict[str, Any]:
+    """``base`` with ``update`` merged in, table by table. A table may not land on a value:
+    ``--set returns=5 --set returns.train.steps=3`` would otherwise drop the 5 unseen (the
+    reverse, a value over a table, reaches ``merge``, which refuses it for a section)."""
     out = dict(base)
     for k, v in update.items():
+        if isinstance(v, Mapping) and k in out and not isinstance(out[k], Mapping):
+            raise ConfigError(
+                f"{prefix}{k}: set to {out[k]!r}, then given keys of its own; it is either a "
+                "value or a table of settings"
+            )
         if isinstance(v, Mapping) and isinstance(out.get(k), Mapping):
-            out[k] = deep_update(dict(out[k]), v)
+            out[k] = deep_update(dict(out[k]), v, f"{prefix}{k}.")
         else:
             out[k] = v
     return out

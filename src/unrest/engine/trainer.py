@@ -26,7 +26,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from unrest.config import TrainConfig
-from unrest.engine.checkpoint import load_tensors, save_tensors
+from unrest.engine.checkpoint import CheckpointError, load_tensors, save_tensors
 from unrest.files import atomic_write_json, read_json, refuse_links
 from unrest.threads import apply_thread_policy, training_work
 
@@ -104,11 +104,29 @@ class Checkpoints:
         self.root = root
 
     def latest(self) -> tuple[int, Path] | None:
+        """The step and directory ``latest.json`` names, once checked against that directory:
+        a pointer edited (or torn) to another step would resume training past its end and
+        finish the stage with weights that never reached it."""
         pointer = self.root / "latest.json"
         if not pointer.is_file():
             return None
         doc = read_json(pointer)
-        return int(doc["step"]), self.root / str(doc["dir"])
+        step = doc.get("step") if isinstance(doc, dict) else None
+        if not isinstance(step, int) or isinstance(step, bool) or step < 1:
+            raise CheckpointError(f"{pointer}: no valid step in {doc!r}")
+        directory = self.root / f"step_{step:08d}"
+        if doc.get("dir") != directory.name:
+            raise CheckpointError(f"{pointer}: step {step} is not in {doc.get('dir')!r}")
+        for name in ("model.safetensors", "optimizer.safetensors", "state.json"):
+            if not (directory / name).is_file():
+                raise CheckpointError(f"{pointer}: its checkpoint lacks {directory / name}")
+        state = read_json(directory / "state.json")
+        loss = state.get("loss") if isinstance(state, dict) else None
+        if not isinstance(state, dict) or state.get("step") != step:
+            raise CheckpointError(f"{directory / 'state.json'} is not the state of step {step}")
+        if loss is not None and not (isinstance(loss, int | float) and math.isfinite(loss)):
+            raise CheckpointError(f"{directory / 'state.json'}: loss {loss!r} is not finite")
+        return step, directory
 
     def save(
         self,
@@ -134,7 +152,7 @@ class Checkpoints:
                 "step": step,
                 "param_groups": groups,
                 "scheduler": sched_state,
-                "loss": loss,
+                "loss": loss if math.isfinite(loss) else None,  # none logged yet
             },
         )
         atomic_write_json(self.root / "latest.json", {"step": step, "dir": directory.name})
@@ -204,6 +222,10 @@ def train(
     sched = warmup_scheduler(opt, cfg.warmup_steps)
     ckpts = Checkpoints(refuse_links(work_dir, work_dir / "checkpoints" / name))
     start = ckpts.restore(module, opt, sched, device)
+    if start >= total:  # checkpoints are taken before the end only
+        raise CheckpointError(
+            f"{ckpts.root}: a checkpoint at step {start} of {total}; delete it to retrain"
+        )
     log_path = refuse_links(work_dir, work_dir / "logs" / f"{name}.csv")
     log_path.parent.mkdir(parents=True, exist_ok=True)
     _trim_csv(log_path, start)
