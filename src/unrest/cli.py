@@ -57,12 +57,16 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
 
 def _guard(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn user errors into one clear line and exit status 2."""
+    """Turn user errors into one clear line and exit status 2, and Ctrl-C into one line and
+    the shell's status for SIGINT, 130: every command resumes where it was interrupted."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            typer.echo("interrupted; re-run the same command to resume", err=True)
+            raise typer.Exit(code=130) from None
         except _user_errors() as e:
             message = e.args[0] if isinstance(e, KeyError) and e.args else e
             typer.echo(f"error: {message}", err=True)
@@ -632,7 +636,7 @@ def diagnose(
     from unrest.data.io import load_dataset
     from unrest.evaluation.diagnose import diagnose as run_diagnose
     from unrest.evaluation.figures.diagnostics import plot_diagnostics
-    from unrest.files import atomic_write_json
+    from unrest.files import atomic_write_json, finite_or_none
 
     if not (run / "run.json").is_file():
         raise ConfigError(f"{run} is not a fitted run directory (no run.json)")
@@ -646,7 +650,7 @@ def diagnose(
         windows=windows,
     )
     path = out or run / "diagnose.json"
-    atomic_write_json(path, result)
+    atomic_write_json(path, finite_or_none(result))  # a share over no steps is missing
     png = plot_diagnostics(result, path.with_suffix(".png"))
     typer.echo(json.dumps(_headline(result), indent=1, default=str))
     typer.echo(f"wrote {path} and {png}")

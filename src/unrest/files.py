@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import json
+import math
 import os
 import shlex
 import sys
@@ -69,6 +70,15 @@ def exclusive_lock(lock_path: Path, what: str) -> Iterator[None]:
         os.close(fd)  # releases the lock
 
 
+def follow_umask(path: Path) -> None:
+    """Give a file or directory made by ``tempfile`` (0600 / 0700, private to its owner) the
+    mode an ordinary ``open`` / ``mkdir`` gives: 0666 / 0777 less the process's umask, so that
+    a run directory shared through a group reads as any other file the user writes."""
+    mask = os.umask(0)  # the only way to read the umask is to set it
+    os.umask(mask)
+    os.chmod(path, (0o777 if path.is_dir() else 0o666) & ~mask)
+
+
 @contextlib.contextmanager
 def atomic_path(path: Path) -> Iterator[Path]:
     """A temporary sibling of ``path`` for the block to write; renamed over ``path`` when the
@@ -77,6 +87,7 @@ def atomic_path(path: Path) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
+        follow_umask(Path(tmp))
         yield Path(tmp)
         os.replace(tmp, path)
     except BaseException:
@@ -92,7 +103,26 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    """Write ``obj`` as strict JSON: NaN and infinity, which Python would write as the
+    non-standard ``NaN`` / ``Infinity`` that other readers reject, are refused (a value that
+    may be missing goes through ``finite_or_none`` first)."""
+    try:
+        text = json.dumps(obj, indent=2, sort_keys=True, allow_nan=False)
+    except ValueError as e:
+        raise ValueError(f"{path}: refusing to write a non-finite number ({e})") from e
+    atomic_write_bytes(path, (text + "\n").encode())
+
+
+def finite_or_none(obj: Any) -> Any:
+    """``obj`` with every NaN or infinite float replaced by None (JSON's null), for documents
+    where a number may legitimately be missing (a share over no steps)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite_or_none(v) for v in obj]
+    return obj
 
 
 def read_json(path: Path) -> Any:

@@ -20,7 +20,6 @@ unpickling; what every format checks on load is in :mod:`unrest.data.validation`
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -37,6 +36,7 @@ from unrest.data.validation import (
     episodes_from_flat,
     require_numeric,
 )
+from unrest.files import atomic_path
 
 _D4RL_REQUIRED = ("observations", "actions", "rewards", "terminals")
 _D4RL_OPTIONAL = ("timeouts", "next_observations", "action_low", "action_high", "action_n")
@@ -259,12 +259,14 @@ def load_d4rl(
 
 def save_npz(dataset: EpisodeDataset, target: Path) -> None:
     """Write a validated ``dataset`` to ``target`` as D4RL arrays in an npz, atomically."""
-    _replace_file(target, lambda tmp: _write_npz(_d4rl_arrays(dataset), tmp))
+    with atomic_path(target) as tmp:
+        _write_npz(_d4rl_arrays(dataset), tmp)
 
 
 def save_hdf5(dataset: EpisodeDataset, target: Path) -> None:
     """Write a validated ``dataset`` to ``target`` as D4RL arrays in an HDF5 file, atomically."""
-    _replace_file(target, lambda tmp: _write_hdf5(_d4rl_arrays(dataset), tmp))
+    with atomic_path(target) as tmp:
+        _write_hdf5(_d4rl_arrays(dataset), tmp)
 
 
 def _d4rl_arrays(dataset: EpisodeDataset) -> dict[str, np.ndarray]:
@@ -312,16 +314,3 @@ def _write_hdf5(arrays: dict[str, np.ndarray], tmp: Path) -> None:
     with h5py.File(tmp, "w") as f:
         for key, array in arrays.items():
             f.create_dataset(key, data=array)  # "infos/<key>" creates the infos group
-
-
-def _replace_file(target: Path, write: Callable[[Path], None]) -> None:
-    """``write`` a temporary sibling, renamed onto ``target`` only once complete."""
-    fd, name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp = Path(name)
-    try:
-        write(tmp)
-        os.replace(tmp, target)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise

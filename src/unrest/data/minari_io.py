@@ -43,6 +43,7 @@ from unrest.data.validation import (
     float32_unchecked,
     require_numeric,
 )
+from unrest.files import follow_umask
 
 _MINARI_DATA = "data"
 _MINARI_METADATA = "metadata.json"
@@ -263,6 +264,7 @@ def _replace_dir(target: Path, write: Callable[[Path], None]) -> None:
         )
     tmp = Path(tempfile.mkdtemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"))
     try:
+        follow_umask(tmp)
         write(tmp)
         if target.exists():
             # rename() may replace only an empty directory: move the old dataset aside first,
