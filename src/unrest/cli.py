@@ -191,21 +191,21 @@ def _resolve(
     device: str | None,
     steps: int | None,
 ) -> FitConfig:
-    # Keys a flag sets after every --set: a --set of one would be dropped without a word.
-    owned: dict[tuple[str, ...], str] = {
-        ("method",): "--method",
-        ("seed",): "--seed",
-        ("device",): "--device",
+    # A flag's value lands after every --set: a --set of the same key to another value would
+    # be dropped without a word, so it is refused, naming the flag.
+    flags: dict[tuple[str, ...], tuple[str, Any]] = {
+        ("method",): ("--method", method),
+        ("seed",): ("--seed", seed),
+        ("device",): ("--device", device),
+        **{(m, "train", "steps"): ("--steps", steps) for m in TRAINED_MODELS},
     }
-    if steps:
-        owned.update({(m, "train", "steps"): "--steps" for m in TRAINED_MODELS})
     for text in assignments or []:
         parsed = parse_assignment(text)
-        for path, flag in owned.items():
+        for path, (flag, value) in flags.items():
             node: Any = parsed
             for part in path:
                 node = node.get(part) if isinstance(node, dict) else None
-            if node is not None:
+            if value is not None and node is not None and node != value:
                 raise ConfigError(f"--set {text}: {'.'.join(path)} is set by {flag}; use {flag}")
     per_model = [f"{m}.train.steps={steps}" for m in TRAINED_MODELS]
     return resolve_fit_config(

@@ -73,27 +73,31 @@ def test_a_checkpoint_state_of_another_step_or_a_nan_loss_is_refused(tmp_path: P
     ("assignment", "expected"),
     [
         ("returns=5", "returns: set to 5"),  # FIT_DT's --steps sets returns.train.steps
-        ("method=unrest", "method is set by --method"),
+        ("method=unrest", "method is set by --method"),  # FIT_DT has --method dt
         ("seed=3", "seed is set by --seed"),
-        ("device=cpu", "device is set by --device"),
-        ("policy.train.steps=3", "policy.train.steps is set by --steps"),
+        ("device=cuda", "device is set by --device"),  # FIT_DT has --device cpu
+        ("policy.train.steps=3", "policy.train.steps is set by --steps"),  # and --steps 4
     ],
 )
 def test_a_setting_that_would_be_dropped_is_refused(
     small_data: Path, tmp_path: Path, assignment: str, expected: str
 ) -> None:
     run = tmp_path / "run"
-    code, output = invoke(*FIT_DT, "--data", small_data, "--out", run, "--set", assignment)
+    code, output = invoke(
+        *FIT_DT, "--seed", "1", "--data", small_data, "--out", run, "--set", assignment
+    )
     assert code == 2, output
     assert output.startswith("error: ") and expected in output, output
     assert not run.exists()
 
 
-def test_fit_still_takes_steps_by_set_without_the_flag(small_data: Path, tmp_path: Path) -> None:
+def test_a_set_that_a_flag_does_not_override_is_taken(small_data: Path, tmp_path: Path) -> None:
     code, output = invoke(
         *FIT_DT[: FIT_DT.index("--steps")], *FIT_DT[FIT_DT.index("--steps") + 2 :],
-        "--set", "policy.train.steps=2", "--data", small_data, "--out", tmp_path / "run",
+        "--set", "policy.train.steps=2", "--set", "seed=3", "--set", "method=dt",
+        "--data", small_data, "--out", tmp_path / "run",
     )  # fmt: skip
     assert code == 0, output
     done = json.loads((tmp_path / "run" / "policy" / "done.json").read_text())
     assert done["policy"]["steps"] == 2
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["config"]["seed"] == 3
