@@ -28,9 +28,11 @@ class UnbuildablePolicy:
         raise ConfigError("unknown config key 'bogus'")
 
 
-@pytest.mark.timeout(60)
-@pytest.mark.parametrize("workers", [0, 1])
-def test_a_policy_that_cannot_be_built_ends_the_evaluation(tmp_path: Path, workers: int) -> None:
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(("workers", "ray_address"), [(0, None), (1, None), (0, "local")])
+def test_a_policy_that_cannot_be_built_ends_the_evaluation(
+    tmp_path: Path, workers: int, ray_address: str | None
+) -> None:
     with pytest.raises(ConfigError, match="bogus"):
         evaluate(
             ENV_ID,
@@ -42,6 +44,7 @@ def test_a_policy_that_cannot_be_built_ends_the_evaluation(tmp_path: Path, worke
             n_envs=1,
             env_kwargs={"marker_dir": str(tmp_path)},
             progress=False,
+            ray_address=ray_address,
         )
     assert not (tmp_path / "x.jsonl").exists()
 

@@ -3,14 +3,17 @@
 A ``Job`` is one episode of one ``Setting`` (env, env kwargs, policy recipe, base seed) bound
 for one results file. ``run_group`` runs a batch of jobs of one setting in lockstep (this
 process, a worker process, a Ray task alike), ``next_batch`` is how the executors cut the
-pending jobs into batches, and ``Attempts`` their retry rule. The executors
+pending jobs into batches, and ``Attempts`` their retry rule. An env or policy that cannot
+be built is not retried: every executor raises its error, as ``workers=0`` does. The executors
 (``unrest.evaluation.workers``, ``unrest.evaluation.ray_executor``) import this module, and it
 imports neither.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
+import pickle
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -192,6 +195,23 @@ def run_group(
         if built is None:
             for env in envs:
                 env.close()
+
+
+def close_envs(envs: Sequence[gym.Env]) -> None:
+    for env in envs:
+        # A broken env may not close cleanly; it is replaced either way.
+        with contextlib.suppress(Exception):
+            env.close()
+
+
+def picklable(error: Exception) -> Exception:
+    """``error`` itself when it survives pickling (a ConfigError, a CheckpointError: an
+    executor raises the very error ``workers=0`` would), else a RuntimeError naming it."""
+    try:
+        pickle.loads(pickle.dumps(error))
+    except Exception:
+        return RuntimeError(f"{type(error).__name__}: {error}")
+    return error
 
 
 def next_batch(pending: list[Job], n_envs: int, prefer: Setting | None = None) -> list[Job]:

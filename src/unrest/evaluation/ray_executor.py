@@ -3,7 +3,8 @@
 Each batch of jobs of one setting (up to ``n_envs`` episodes of one results file) becomes a
 Ray task that builds its envs and policy, runs ``run_group`` and returns its rows. A task
 whose worker dies is retried once by Ray; a task that raises or exceeds ``episode_timeout``
-is cancelled and its episodes are re-submitted once, then recorded as failed with the reason.
+is cancelled and its episodes are re-submitted once, then recorded as failed with the reason;
+a task that cannot build its env or policy returns that error, which the driver raises.
 Results are written as tasks finish, so a finished episode is never lost. Ray is an optional
 extra (``pip install unrest[ray]``).
 """
@@ -14,16 +15,26 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from unrest.evaluation.jobs import Attempts, Job, next_batch, run_group
+from unrest.evaluation.jobs import Attempts, Job, close_envs, next_batch, picklable, run_group
 
 
-def _run_batch(batch: list[Job], n_envs: int) -> list[dict[str, Any]]:
+def _run_batch(batch: list[Job], n_envs: int) -> tuple[Exception | None, list[dict[str, Any]]]:
+    """The rows of the batch, or the error that building its env or policy raised (not to be
+    retried: the driver raises it)."""
     from unrest.threads import apply_thread_policy
 
     apply_thread_policy(requested=1)  # one task per CPU, as the local workers
     rows: list[dict[str, Any]] = []
-    run_group(batch[0].setting, batch, n_envs, lambda job, row: rows.append(row))
-    return rows
+    setting = batch[0].setting
+    try:
+        built = setting.build(n_envs)
+    except Exception as e:
+        return picklable(e), rows
+    try:
+        run_group(setting, batch, n_envs, lambda job, row: rows.append(row), built=built)
+    finally:
+        close_envs(built[0])
+    return None, rows
 
 
 def run_on_ray(
@@ -66,11 +77,13 @@ def run_on_ray(
             for ref in done:
                 batch, _ = running.pop(ref)
                 try:
-                    rows = ray.get(ref)
+                    setup_error, rows = ray.get(ref)
                 except Exception as e:  # the task raised, or its worker died twice
                     cause = getattr(e, "cause", None) or e  # Ray wraps the task's exception
                     charge(batch, f"{type(cause).__name__}: {str(cause).splitlines()[0][:300]}")
                     continue
+                if setup_error is not None:
+                    raise setup_error
                 by_episode = {job.episode: job for job in batch}
                 for row in rows:
                     on_result(by_episode[int(row["episode"])], row)

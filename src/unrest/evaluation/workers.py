@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import pickle
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -34,26 +33,17 @@ from typing import Any
 
 import gymnasium as gym
 
-from unrest.evaluation.jobs import Attempts, Job, Setting, next_batch, run_group
+from unrest.evaluation.jobs import (
+    Attempts,
+    Job,
+    Setting,
+    close_envs,
+    next_batch,
+    picklable,
+    run_group,
+)
 from unrest.rollout import BatchPolicy
 from unrest.threads import apply_thread_policy
-
-
-def _close(envs: Sequence[gym.Env]) -> None:
-    for env in envs:
-        # A broken env may not close cleanly; it is replaced either way.
-        with contextlib.suppress(Exception):
-            env.close()
-
-
-def _picklable(error: Exception) -> Exception:
-    """``error`` itself when it survives the pipe (a ConfigError, a CheckpointError: the
-    parent raises the very error ``--workers 0`` would), else a RuntimeError naming it."""
-    try:
-        pickle.loads(pickle.dumps(error))
-    except Exception:
-        return RuntimeError(f"{type(error).__name__}: {error}")
-    return error
 
 
 def _worker_main(conn: Connection, n_envs: int) -> None:
@@ -75,12 +65,12 @@ def _worker_main(conn: Connection, n_envs: int) -> None:
             break
         if batch[0].setting != setting or built is None:
             if built is not None:
-                _close(built[0])
+                close_envs(built[0])
                 built, setting = None, None
             try:
                 built = batch[0].setting.build(n_envs)
             except Exception as e:  # no episode can run: the parent raises it
-                conn.send(("setup", _picklable(e)))
+                conn.send(("setup", picklable(e)))
                 continue
             setting = batch[0].setting
         try:
@@ -97,12 +87,12 @@ def _worker_main(conn: Connection, n_envs: int) -> None:
                 ("error", (current[0], f"{type(e).__name__}: {e}", traceback.format_exc(limit=5)))
             )
             if built is not None:
-                _close(built[0])
+                close_envs(built[0])
             built, setting = None, None
         current[0] = -1
         conn.send(("idle", None))
     if built is not None:
-        _close(built[0])
+        close_envs(built[0])
 
 
 @dataclass
