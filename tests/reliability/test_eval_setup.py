@@ -11,6 +11,7 @@ import gymnasium as gym
 import pytest
 from typer.testing import CliRunner
 
+from tests.reliability.conftest import FIT_DT, invoke
 from tests.reliability.faulty_env import ZeroPolicy
 from unrest.cli import app
 from unrest.config import ConfigError
@@ -67,3 +68,19 @@ def test_an_env_that_cannot_be_built_ends_the_evaluation(tmp_path: Path) -> None
             ENV_ID, ZeroPolicy(), episodes=2, seed=0, out=tmp_path / "x.jsonl", workers=1,
             n_envs=1, progress=False,
         )  # fmt: skip
+
+
+@pytest.mark.timeout(120)
+def test_the_issue_commands_end_with_one_error_line(small_data: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    code, output = invoke(*FIT_DT, "--data", small_data, "--out", run)
+    assert code == 0, output
+    evaluate_run = ["evaluate", "--run", run, "--env", "unrest/ToyDriving-v0", "--episodes", "2"]
+    evaluate_run += ["--workers", "1", "--out", tmp_path / "x.jsonl", "--quiet"]
+    code, output = invoke(*evaluate_run, "--set", "bogus=1")
+    assert code == 2 and output.startswith("error: unknown config key 'bogus'"), output
+    weights = run / "policy" / "policy.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    code, output = invoke(*evaluate_run)
+    assert code == 2 and output.startswith("error: ") and "safetensors" in output, output
+    assert len(output.strip().splitlines()) == 1
