@@ -21,13 +21,15 @@ These checks, shared by every format, are in :mod:`unrest.data.validation`.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Literal
 
+import gymnasium as gym
 import numpy as np
+from gymnasium.envs.registration import EnvSpec
 
-from unrest.data.d4rl import load_d4rl, read_hdf5, read_npz, save_hdf5, save_npz
+from unrest.data.d4rl import D4RL_KEYS, load_d4rl, read_hdf5, read_npz, save_hdf5, save_npz
 from unrest.data.episode import ActionSpec, DataError, EpisodeDataset
 from unrest.data.minari_io import (
     is_minari_main_file,
@@ -45,7 +47,6 @@ Format = Literal["npz", "hdf5", "minari"]
 _WRITERS: dict[Format, Callable[[EpisodeDataset, Path], None]] = {
     "npz": save_npz,
     "hdf5": save_hdf5,
-    "minari": save_minari,
 }
 
 
@@ -54,16 +55,32 @@ class DatasetNotFoundError(DataError, FileNotFoundError):
 
 
 def load_dataset(
-    path: PathLike, *, action_spec: ActionSpec | None = None, name: str | None = None
+    path: PathLike,
+    *,
+    action_spec: ActionSpec | None = None,
+    name: str | None = None,
+    keys: Mapping[str, str] | None = None,
 ) -> EpisodeDataset:
     """Load and validate a D4RL ``.npz``/``.hdf5`` file or a local Minari dataset.
 
     ``action_spec`` overrides the action space the file declares or implies (Minari: its action
     space; D4RL: the stored ``action_*`` keys, else Discrete with ``n = max + 1`` for 1-D integer
-    actions, else a Box spanning the data widened slightly); actions are checked against it.
-    ``name`` defaults to the file stem or the Minari dataset id.
+    actions, else a Box spanning the data widened slightly, with a warning that gives it);
+    actions are checked against it. ``name`` defaults to the file stem or the Minari dataset
+    id. ``keys`` maps a D4RL file's own keys to the D4RL ones (``{"dones": "terminals"}``).
     """
     p = Path(path)
+    keys = dict(keys or {})
+    unknown = sorted(
+        k for k, v in keys.items() if v not in D4RL_KEYS and not v.startswith("infos/")
+    )
+    if unknown:
+        raise DataError(
+            f"--keys {', '.join(f'{k}={keys[k]}' for k in unknown)}: not a D4RL key; the keys "
+            f"are {', '.join(D4RL_KEYS)} and infos/NAME"
+        )
+    if keys and not (p.is_file() and p.suffix.lower() in (".npz", ".hdf5", ".h5")):
+        raise DataError(f"{path}: --keys applies to D4RL .npz/.hdf5 files only")
     if p.is_dir():
         return load_minari(minari_data_dir(p), action_spec, name)
     if p.is_file():
@@ -71,9 +88,9 @@ def load_dataset(
             return load_minari(p.parent, action_spec, name)
         suffix = p.suffix.lower()
         if suffix == ".npz":
-            arrays = read_npz(p)
+            arrays = read_npz(p, keys)
         elif suffix in (".hdf5", ".h5"):
-            arrays = read_hdf5(p)
+            arrays = read_hdf5(p, keys)
         else:
             raise DataError(
                 f"{p}: unknown dataset format {suffix!r}; expected .npz, .hdf5/.h5 or a Minari "
@@ -89,15 +106,24 @@ def load_dataset(
     )
 
 
-def save_dataset(dataset: EpisodeDataset, path: PathLike, *, format: Format | None = None) -> Path:
+def save_dataset(
+    dataset: EpisodeDataset,
+    path: PathLike,
+    *,
+    format: Format | None = None,
+    env_spec: EnvSpec | None = None,
+    observation_space: gym.spaces.Box | None = None,
+) -> Path:
     """Validate ``dataset`` and write it to ``path``; returns the path written.
 
     ``format`` defaults from the path: ``.npz`` gives D4RL arrays in an npz (with
     ``next_observations``, ``timeouts`` and the action space, see :mod:`unrest.data.d4rl`),
     ``.hdf5``/``.h5`` the same arrays in an HDF5 file, anything else a Minari dataset
     directory that ``minari.load_dataset`` opens (its id is the path relative to the Minari root
-    when the path lies under it, else the directory name, ``-v0`` appended when it has no
-    version). An episode that ends neither terminated nor truncated is written truncated.
+    when the path lies under it, else ``unrest/`` and the directory name, ``-v0`` appended when
+    it has no version; ``env_spec`` and ``observation_space``, of the env the data comes from,
+    let Minari's ``recover_environment`` rebuild it and give the observation bounds). An
+    episode that ends neither terminated nor truncated is written truncated.
 
     The output is built in a temporary sibling and renamed into place only when complete: a
     failure leaves no partial output and an existing dataset at ``path`` untouched. An existing
@@ -106,13 +132,16 @@ def save_dataset(dataset: EpisodeDataset, path: PathLike, *, format: Format | No
     """
     target = Path(path)
     fmt = format or _format_from_path(target)
-    if fmt not in _WRITERS:
+    if fmt not in (*_WRITERS, "minari"):
         raise DataError(f"{target}: unknown format {fmt!r}; expected npz, hdf5 or minari")
     if fmt != "minari" and target.is_dir():
         raise DataError(f"{target}: is a directory; cannot write a .{fmt} file there")
     validate_dataset(dataset)
     target.parent.mkdir(parents=True, exist_ok=True)
-    _WRITERS[fmt](dataset, target)
+    if fmt == "minari":
+        save_minari(dataset, target, env_spec, observation_space)
+    else:
+        _WRITERS[fmt](dataset, target)
     return target
 
 

@@ -24,13 +24,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from unrest.baselines import fit_baseline
+from unrest.baselines import BASELINE_CONFIGS, fit_baseline
 from unrest.config import ConfigError, FitConfig, to_dict
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, pack, timestep_quantiles
 from unrest.engine.checkpoint import save_model
 from unrest.engine.inference import resolve_device
-from unrest.engine.trainer import clear_checkpoints, train
+from unrest.engine.trainer import clear_checkpoints, derived_steps, train
 from unrest.models.decision import Condition, DecisionSpec, DecisionTransformer
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.pipeline.batches import (
@@ -541,6 +541,40 @@ _STAGE_FUNCS: dict[str, Callable[[FitContext], dict[str, Any]]] = {
 # ---------------------------------------------------------------------------------------------
 
 
+def training_plan(config: FitConfig, n_samples: int) -> dict[str, tuple[int, int]]:
+    """Per stage of the method, its optimiser steps and what the epoch rule alone would give
+    (the two differ where ``max_steps`` caps it)."""
+    trained = {
+        "returns": config.returns.train,
+        "policy": config.policy.train,
+        "truncated": config.truncated.train,
+    }
+    if config.method in BASELINE_CONFIGS:
+        trained["baseline"] = getattr(config, config.method).train
+    plan = {
+        stage: (derived_steps(cfg, n_samples), derived_steps(replace(cfg, max_steps=0), n_samples))
+        for stage, cfg in trained.items()
+        if stage in STAGES[config.method]
+    }
+    if "predictor" in STAGES[config.method]:
+        steps = config.predictor.network_steps
+        plan["predictor"] = (steps, steps)
+    return plan
+
+
+def _log_plan(config: FitConfig, n_samples: int) -> None:
+    parts = [
+        f"{stage} {steps:,}" + (f" (capped from {uncapped:,})" if uncapped > steps else "")
+        for stage, (steps, uncapped) in training_plan(config, n_samples).items()
+    ]
+    log.info(
+        "plan: %s transitions; optimiser steps per stage: %s (each stage's time is estimated "
+        "after its first steps)",
+        f"{n_samples:,}",
+        ", ".join(parts),
+    )
+
+
 def _checked(
     config: FitConfig, dataset: EpisodeDataset, run_dir: Path, stages: tuple[str, ...] | None
 ) -> tuple[PackedDataset, dict[str, Any]]:
@@ -579,8 +613,10 @@ def prepare_run(
     stages: tuple[str, ...] | None = None,
 ) -> FitContext:
     """Check that ``stages`` (default: every stage of the method) may run in ``run_dir``, and
-    only then write ``run.json`` and ``data.json``; pack the data for the stages."""
+    only then write ``run.json`` and ``data.json``; pack the data for the stages and log the
+    training plan."""
     packed, doc = _checked(config, dataset, run_dir, stages)
+    _log_plan(config, packed.n_steps)
     write_run_documents(run_dir, config, dataset.name, doc)
     return _context(config, dataset, run_dir, packed, progress)
 
