@@ -38,7 +38,8 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     for seed in (1, 2):
         run = root / f"bc{seed}"
         code, output = invoke(
-            "fit", "--data", data, "--out", run, "--method", "bc", *TINY, "--steps", 5,
+            "fit", "--data", data, "--out", run, "--method", "bc", *TINY,
+            "--set", "policy.train.steps=5",
             "--seed", seed,
         )  # fmt: skip
         assert code == 0, output
