@@ -19,7 +19,14 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from unrest.config import TRAINED_MODELS, ConfigError, FitConfig, field_help, resolve_fit_config
+from unrest.config import (
+    TRAINED_MODELS,
+    ConfigError,
+    FitConfig,
+    field_help,
+    parse_assignment,
+    resolve_fit_config,
+)
 
 if TYPE_CHECKING:
     pass
@@ -44,6 +51,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from unrest.data.episode import DataError
     from unrest.engine.checkpoint import CheckpointError
     from unrest.evaluation.results import ResultsError
+    from unrest.files import LockedError, UnsafePathError
     from unrest.runs import RunDirError
 
     return (
@@ -51,6 +59,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
         DataError,
         CheckpointError,
         RunDirError,
+        UnsafePathError,
+        LockedError,
         ResultsError,
         FileNotFoundError,
         KeyError,
@@ -58,12 +68,16 @@ def _user_errors() -> tuple[type[BaseException], ...]:
 
 
 def _guard(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn user errors into one clear line and exit status 2."""
+    """Turn user errors into one clear line and exit status 2, and Ctrl-C into one line and
+    the shell's status for SIGINT, 130: every command resumes where it was interrupted."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
+        except KeyboardInterrupt:
+            typer.echo("interrupted; re-run the same command to resume", err=True)
+            raise typer.Exit(code=130) from None
         except _user_errors() as e:
             message = e.args[0] if isinstance(e, KeyError) and e.args else e
             typer.echo(f"error: {message}", err=True)
@@ -241,6 +255,22 @@ def _resolve(
     device: str | None,
     steps: int | None,
 ) -> FitConfig:
+    # A flag's value lands after every --set: a --set of the same key to another value would
+    # be dropped without a word, so it is refused, naming the flag.
+    flags: dict[tuple[str, ...], tuple[str, Any]] = {
+        ("method",): ("--method", method),
+        ("seed",): ("--seed", seed),
+        ("device",): ("--device", device),
+        **{(m, "train", "steps"): ("--steps", steps) for m in TRAINED_MODELS},
+    }
+    for text in assignments or []:
+        parsed = parse_assignment(text)
+        for path, (flag, value) in flags.items():
+            node: Any = parsed
+            for part in path:
+                node = node.get(part) if isinstance(node, dict) else None
+            if value is not None and node is not None and node != value:
+                raise ConfigError(f"--set {text}: {'.'.join(path)} is set by {flag}; use {flag}")
     per_model = [f"{m}.train.steps={steps}" for m in TRAINED_MODELS]
     return resolve_fit_config(
         preset,
@@ -266,20 +296,15 @@ def _fit_stages(
     quiet: bool,
     data_options: tuple[list[str] | None, str | None, str | None],
 ) -> None:
-    from unrest.pipeline.fit import prepare_run, run_stage
+    from unrest.pipeline.fit import open_run, run_stage
     from unrest.runs import STAGES
 
     cfg = _resolve(method, preset, config, assignments, seed, device, steps)
     dataset = _load_data(data, *data_options)
-    ctx = prepare_run(cfg, dataset, out, progress=not quiet)
-    for stage in stages or STAGES[cfg.method]:
-        if stage not in STAGES[cfg.method]:
-            raise ConfigError(
-                f"method {cfg.method!r} has no stage {stage!r}; its stages: "
-                f"{', '.join(STAGES[cfg.method])}"
-            )
-        summary = run_stage(ctx, stage)
-        typer.echo(f"{stage}: done  {json.dumps(summary, default=str)[:300]}")
+    with open_run(cfg, dataset, out, progress=not quiet, stages=stages) as ctx:
+        for stage in stages or STAGES[cfg.method]:
+            summary = run_stage(ctx, stage)
+            typer.echo(f"{stage}: done  {json.dumps(summary, default=str)[:300]}")
 
 
 def _fit_command(name: str, stages: tuple[str, ...] | None, doc: str) -> None:
@@ -414,7 +439,7 @@ def evaluate(
     quiet: QuietOpt = False,
 ) -> None:
     """Evaluate a fitted run (or the env's expert) and write per-episode results."""
-    from unrest.config import deep_update, parse_assignment
+    from unrest.config import deep_update
     from unrest.evaluation.evaluate import ExpertPolicy, run_policy
     from unrest.evaluation.evaluate import evaluate as run_evaluation
     from unrest.evaluation.jobs import PolicyRecipe
@@ -690,7 +715,7 @@ def diagnose(
     planner feeds against those it realises. `unrest report RUN` draws the figure again."""
     from unrest.evaluation.diagnose import diagnose as run_diagnose
     from unrest.evaluation.figures.diagnostics import plot_diagnostics
-    from unrest.files import atomic_write_json
+    from unrest.files import atomic_write_json, finite_or_none
 
     if not (run / "run.json").is_file():
         raise ConfigError(f"{run} is not a fitted run directory (no run.json)")
@@ -704,7 +729,7 @@ def diagnose(
         windows=windows,
     )
     path = out or run / "diagnose.json"
-    atomic_write_json(path, result)
+    atomic_write_json(path, finite_or_none(result))  # a share over no steps is missing
     png = plot_diagnostics(result, path.with_suffix(".png"))
     typer.echo(json.dumps(_headline(result), indent=1, default=str))
     typer.echo(f"wrote {path} and {png}")

@@ -7,8 +7,12 @@ leaves the previous file intact and never a torn one.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
+import math
 import os
+import shlex
+import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,6 +21,62 @@ from typing import Any
 
 class CheckpointError(RuntimeError):
     """A checkpoint is missing, corrupt, of another format version, or not safetensors."""
+
+
+class UnsafePathError(RuntimeError):
+    """A path inside a directory unrest owns is a symbolic link: writing or pruning through
+    it would reach files outside that directory."""
+
+
+def refuse_links(root: Path, path: Path) -> Path:
+    """``path`` (``root`` or below it), after checking that no part of it below ``root`` is a
+    symbolic link. Run directories are pruned (old checkpoints, finished stages' checkpoint
+    folders), so a link inside one would delete or overwrite the files it points to."""
+    node = root
+    for part in path.relative_to(root).parts:
+        node = node / part
+        if node.is_symlink():
+            raise UnsafePathError(
+                f"{node} is a symbolic link (to {os.readlink(node)}); unrest never writes or "
+                f"deletes through a link out of {root}: replace it with a plain directory"
+            )
+    return path
+
+
+class LockedError(RuntimeError):
+    """Another process holds the lock of a run directory or a results file."""
+
+
+@contextlib.contextmanager
+def exclusive_lock(lock_path: Path, what: str) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``lock_path`` for the block, or fail at once naming the
+    process that holds it: two commands writing one run directory or one results file would
+    interleave their writes. The lock file stays (removing it would let a third process lock
+    a fresh file while the second still holds the old one) and records its last holder."""
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = lock_path.read_text().strip() or "another process"
+            raise LockedError(
+                f"{what} is in use by {holder}; wait for it to finish or stop it"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"pid {os.getpid()} ({shlex.join(sys.argv)})\n".encode())
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def follow_umask(path: Path) -> None:
+    """Give a file or directory made by ``tempfile`` (0600 / 0700, private to its owner) the
+    mode an ordinary ``open`` / ``mkdir`` gives: 0666 / 0777 less the process's umask, so that
+    a run directory shared through a group reads as any other file the user writes."""
+    mask = os.umask(0)  # the only way to read the umask is to set it
+    os.umask(mask)
+    os.chmod(path, (0o777 if path.is_dir() else 0o666) & ~mask)
 
 
 @contextlib.contextmanager
@@ -28,6 +88,7 @@ def atomic_path(path: Path) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
+        follow_umask(Path(tmp))
         yield Path(tmp)
         os.replace(tmp, path)
     except BaseException as e:
@@ -45,7 +106,26 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    """Write ``obj`` as strict JSON: NaN and infinity, which Python would write as the
+    non-standard ``NaN`` / ``Infinity`` that other readers reject, are refused (a value that
+    may be missing goes through ``finite_or_none`` first)."""
+    try:
+        text = json.dumps(obj, indent=2, sort_keys=True, allow_nan=False)
+    except ValueError as e:
+        raise ValueError(f"{path}: refusing to write a non-finite number ({e})") from e
+    atomic_write_bytes(path, (text + "\n").encode())
+
+
+def finite_or_none(obj: Any) -> Any:
+    """``obj`` with every NaN or infinite float replaced by None (JSON's null), for documents
+    where a number may legitimately be missing (a share over no steps)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [finite_or_none(v) for v in obj]
+    return obj
 
 
 def read_json(path: Path) -> Any:

@@ -13,6 +13,7 @@ setting is refused (``unrest.evaluation.results``).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -38,7 +39,7 @@ from unrest.evaluation.results import (
     summary_path,
 )
 from unrest.evaluation.workers import run_in_workers
-from unrest.files import atomic_write_json
+from unrest.files import atomic_write_json, exclusive_lock
 from unrest.planning import BatchPlanner, load_batch_planner
 from unrest.rollout import BatchPolicy, EpisodePolicies, Policy
 from unrest.runs import fingerprint, read_data_document, require_finished, run_config
@@ -258,32 +259,39 @@ def evaluate_files(
     """Run the unfinished episodes of every file in one executor (``retry_failed``: the failed
     ones too), then summarise each file (the summary goes beside it); returns the summaries in
     the order of ``files``. Every file is checked first (``results.claim``): one that is not
-    ours, or holds another setting's rows, is refused before any episode runs."""
-    identities: dict[PolicyRecipe, dict[str, Any]] = {}  # a run's weights are hashed once
-    made_by = []
-    for f in files:
-        policy = f.setting.policy
-        if policy not in identities:
-            identities[policy] = recipe_identity(policy)
-        made_by.append(f.made_by(identities[policy]))
-        claim(f.out, made_by[-1], f.header())
-    jobs = [
-        job
-        for f in files
-        for job in plan_jobs(f.setting, f.episodes, f.out, dict(f.label), retry_failed)
-    ]
-    run_jobs(
-        jobs,
-        workers=workers,
-        n_envs=n_envs,
-        episode_timeout=episode_timeout,
-        progress=progress,
-        ray_address=ray_address,
-    )
-    return [
-        summarize_file(f.out, f.episodes, {**f.header(), MADE_BY: m})
-        for f, m in zip(files, made_by, strict=True)
-    ]
+    ours, or holds another setting's rows, is refused before any episode runs. Each file is
+    locked (``FILE.lock`` beside it) for the call: a second command on it fails at once rather
+    than appending the same episodes twice."""
+    with contextlib.ExitStack() as locks:
+        for out in sorted({f.out for f in files}):
+            locks.enter_context(
+                exclusive_lock(out.with_name(out.name + ".lock"), f"results file {out}")
+            )
+        identities: dict[PolicyRecipe, dict[str, Any]] = {}  # a run's weights are hashed once
+        made_by = []
+        for f in files:
+            policy = f.setting.policy
+            if policy not in identities:
+                identities[policy] = recipe_identity(policy)
+            made_by.append(f.made_by(identities[policy]))
+            claim(f.out, made_by[-1], f.header())
+        jobs = [
+            job
+            for f in files
+            for job in plan_jobs(f.setting, f.episodes, f.out, dict(f.label), retry_failed)
+        ]
+        run_jobs(
+            jobs,
+            workers=workers,
+            n_envs=n_envs,
+            episode_timeout=episode_timeout,
+            progress=progress,
+            ray_address=ray_address,
+        )
+        return [
+            summarize_file(f.out, f.episodes, {**f.header(), MADE_BY: m})
+            for f, m in zip(files, made_by, strict=True)
+        ]
 
 
 def evaluate(

@@ -15,9 +15,10 @@ directory made with a different configuration, rather than mixing two runs.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -27,7 +28,7 @@ import torch
 
 from unrest.baselines import BASELINE_CONFIGS, fit_baseline
 from unrest.baselines.esper import fit_esper
-from unrest.config import FitConfig, to_dict
+from unrest.config import ConfigError, FitConfig, to_dict
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, pack, timestep_quantiles
 from unrest.engine.checkpoint import save_model
@@ -47,18 +48,19 @@ from unrest.runs import (
     STAGES,
     RunDirError,
     begin_stage,
+    check_run,
     data_document,
     finish_stage,
     global_condition,
-    is_finished,
     load_esper_labels,
     load_labels,
     load_return_model,
+    lock_run,
+    require_earlier,
     run_eps,
     save_npz,
     stage_summary,
-    write_data_document,
-    write_run_document,
+    write_run_documents,
 )
 from unrest.uncertainty.estimate import label_uncertainty, resolve_threshold
 from unrest.uncertainty.predictors import (
@@ -605,16 +607,26 @@ def _log_plan(config: FitConfig, n_samples: int) -> None:
     )
 
 
-def prepare_run(
-    config: FitConfig, dataset: EpisodeDataset, run_dir: Path, progress: bool = True
-) -> FitContext:
-    """Write (or check) ``run.json`` and ``data.json``, pack the data for the stages and log
-    the training plan."""
-    write_run_document(run_dir, config, dataset.name)
+def _checked(
+    config: FitConfig, dataset: EpisodeDataset, run_dir: Path, stages: tuple[str, ...] | None
+) -> tuple[PackedDataset, dict[str, Any]]:
+    """The packed data and ``data.json`` of a run, once every refusal has been checked."""
+    order = STAGES[config.method]
+    for stage in stages or ():
+        if stage not in order:
+            raise ConfigError(
+                f"method {config.method!r} has no stage {stage!r}; its stages: {', '.join(order)}"
+            )
     norm = dataset.norm_stats()
     packed = pack(dataset, norm)
-    _log_plan(config, packed.n_steps)
-    write_data_document(run_dir, data_document(dataset, norm, packed))
+    doc = data_document(dataset, norm, packed)
+    check_run(run_dir, config, doc, stages or order)
+    return packed, doc
+
+
+def _context(
+    config: FitConfig, dataset: EpisodeDataset, run_dir: Path, packed: PackedDataset, progress: bool
+) -> FitContext:
     return FitContext(
         config=config,
         run_dir=run_dir,
@@ -625,11 +637,42 @@ def prepare_run(
     )
 
 
+def prepare_run(
+    config: FitConfig,
+    dataset: EpisodeDataset,
+    run_dir: Path,
+    progress: bool = True,
+    stages: tuple[str, ...] | None = None,
+) -> FitContext:
+    """Check that ``stages`` (default: every stage of the method) may run in ``run_dir``, and
+    only then write ``run.json`` and ``data.json``; pack the data for the stages and log the
+    training plan."""
+    packed, doc = _checked(config, dataset, run_dir, stages)
+    _log_plan(config, packed.n_steps)
+    write_run_documents(run_dir, config, dataset.name, doc)
+    return _context(config, dataset, run_dir, packed, progress)
+
+
+@contextlib.contextmanager
+def open_run(
+    config: FitConfig,
+    dataset: EpisodeDataset,
+    run_dir: Path,
+    progress: bool = True,
+    stages: tuple[str, ...] | None = None,
+) -> Iterator[FitContext]:
+    """``prepare_run`` holding the run directory's lock for the block, so that a second
+    command on the directory fails at once, naming this one. The checks run before the lock
+    is taken, so that a refused command creates nothing (not even the lock file), and again
+    under it, in case another command changed the directory meanwhile."""
+    _checked(config, dataset, run_dir, stages)
+    with lock_run(run_dir):
+        yield prepare_run(config, dataset, run_dir, progress, stages)
+
+
 def run_stage(ctx: FitContext, stage: str) -> dict[str, Any]:
     """Run one stage unless finished; returns its ``done.json`` summary."""
-    for earlier in STAGES[ctx.config.method][: STAGES[ctx.config.method].index(stage)]:
-        if not is_finished(ctx.run_dir, earlier):
-            raise RunDirError(f"stage {stage!r} needs stage {earlier!r} to be finished first")
+    require_earlier(ctx.run_dir, ctx.config.method, stage)
     if begin_stage(ctx.run_dir, ctx.config, stage):
         log.info("stage %s: running", stage)
         summary = _STAGE_FUNCS[stage](ctx)
@@ -641,5 +684,5 @@ def fit(
     config: FitConfig, dataset: EpisodeDataset, run_dir: Path, progress: bool = True
 ) -> dict[str, dict[str, Any]]:
     """Run every stage of ``config.method``; finished stages are skipped."""
-    ctx = prepare_run(config, dataset, run_dir, progress)
-    return {stage: run_stage(ctx, stage) for stage in STAGES[config.method]}
+    with open_run(config, dataset, run_dir, progress) as ctx:
+        return {stage: run_stage(ctx, stage) for stage in STAGES[config.method]}
