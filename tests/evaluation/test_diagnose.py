@@ -30,7 +30,14 @@ def test_diagnose_writes_every_section_and_report_draws_it(unrest_run: Path, toy
     sens = d["condition_sensitivity"]
     assert set(sens) == {"span_return", "global_return"}
     assert all(math.isfinite(v) and v >= 0 for v in sens.values())
-    assert d["labels"]["u_at_t0"]["share_above_eps"] >= 0
+    t0 = d["labels"]["u_at_t0"]
+    assert 0.0 <= t0["share_above_eps"] <= 1.0
+    assert t0["quantiles"]["0.1"] <= t0["quantiles"]["0.5"] <= t0["quantiles"]["0.9"]
+    # The share above eps agrees with where eps falls among the quantiles of u at t = 0.
+    if t0["quantiles"]["0.1"] > d["labels"]["eps"]:
+        assert t0["share_above_eps"] >= 0.85
+    if t0["quantiles"]["0.9"] < d["labels"]["eps"]:
+        assert t0["share_above_eps"] <= 0.15
     roll = d["rollouts"]
     assert roll["steps"] == len(roll["fed_bin"]) == len(roll["realised_bin"]) > 0
     assert 0 <= roll["share_fed_in_rare_bins"] <= 1 and 0 <= roll["share_dummy"] <= 1

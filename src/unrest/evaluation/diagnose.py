@@ -32,7 +32,15 @@ import torch
 
 from unrest.config import FitConfig
 from unrest.data.episode import EpisodeDataset
-from unrest.data.windows import PackedDataset, gather, pack, timestep_quantiles, window_index
+from unrest.data.windows import (
+    PackedDataset,
+    gather,
+    pack,
+    returns_to_go,
+    timestep_quantiles,
+    truncated_returns,
+    window_index,
+)
 from unrest.engine.inference import inference, resolve_device
 from unrest.envs import envs_per_process
 from unrest.evaluation.jobs import make_envs
@@ -51,7 +59,7 @@ from unrest.runs import (
 )
 from unrest.uncertainty.estimate import label_uncertainty
 from unrest.uncertainty.predictors import leave_one_out_flags, load_predictor
-from unrest.uncertainty.segment import segment_dataset
+from unrest.uncertainty.segment import nearest_seen_span, segment_dataset
 
 RARE_BIN = 0.01  # a one-hot bin holding less than this share of training steps is "rare"
 TIMESTEP_BINS = 40
@@ -78,8 +86,7 @@ def _per_span_quantiles(span: np.ndarray, values: np.ndarray, q: float, horizon:
     if seen.size == 0:
         return out
     at = np.array([np.quantile(values[span == h], q) for h in seen])
-    h = np.arange(1, horizon + 1)
-    out[1:] = at[np.abs(h[:, None] - seen[None, :]).argmin(axis=1)]
+    out[1:] = at[nearest_seen_span(seen, horizon)]
     return out
 
 
@@ -195,11 +202,10 @@ def rollout_conditions(
     for ep_steps in steps.values():
         rewards = np.array([s.reward for s in ep_steps])
         if config.policy.global_return == "window":
-            c = np.concatenate([[0.0], np.cumsum(rewards)])
-            t = np.arange(len(rewards))
-            actual = c[np.minimum(t + config.policy.global_return_window, len(rewards))] - c[t]
+            window = np.full(len(rewards), config.policy.global_return_window)
+            actual = truncated_returns(rewards, window)
         else:
-            actual = np.cumsum(rewards[::-1])[::-1]
+            actual = returns_to_go(rewards, 1.0)
         fed.append([s.policy_info["global_condition"] for s in ep_steps])
         realised.append(actual)
         dummy.append([bool(s.policy_info["uncertain"]) for s in ep_steps])

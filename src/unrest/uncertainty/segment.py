@@ -136,11 +136,16 @@ def span_statistics(
     seen = np.flatnonzero(count[1:] > 0) + 1
     m = total[seen] / count[seen]
     s = np.sqrt(np.maximum(square[seen] / count[seen] - m**2, 0.0))
-    # Every span 1..H takes the statistics of its nearest seen span (ties: the shorter one).
-    h = np.arange(1, horizon + 1)
-    nearest = np.abs(h[:, None] - seen[None, :]).argmin(axis=1)
+    nearest = nearest_seen_span(seen, horizon)
     mean[1:], std[1:] = m[nearest], np.maximum(s[nearest], floor)
     return mean, std
+
+
+def nearest_seen_span(seen: np.ndarray, horizon: int) -> np.ndarray:
+    """[H] for each span 1..H, the index in ``seen`` (sorted spans that have steps) of the
+    nearest one (ties: the shorter), so a span no step has borrows from it."""
+    h = np.arange(1, horizon + 1)
+    return np.abs(h[:, None] - np.asarray(seen)[None, :]).argmin(axis=1)
 
 
 def typical_reset_span(span: np.ndarray, horizon: int, share: float = 0.1) -> int:
