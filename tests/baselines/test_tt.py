@@ -111,6 +111,30 @@ def test_fit_save_load_round_trip(tmp_path: Path, kind: str) -> None:
     assert torch.equal(last, second.next_logits(tokens))
 
 
+def test_no_prediction_reads_a_past_value_token() -> None:
+    # The code's attention mask: a value token is hindsight (its episode's future return), so
+    # changing one changes no logit but its own position's (the next observation token, which
+    # it reaches through its own residual stream, as in the code), in training and planning.
+    torch.manual_seed(0)
+    model = build_tt(dataset_of("box"), pack(dataset_of("box")), small(steps=1), CPU)[0].eval()
+    w = model.width
+    tokens = torch.randint(0, 16, (2, 3 * w + 2))
+    edited = tokens.clone()
+    value = 2 * w - 1  # the second transition's value token
+    edited[:, value] = (tokens[:, value] + 5) % 16
+    with torch.no_grad():
+        before, after = model(tokens), model(edited)
+        last = model.next_logits(tokens), model.next_logits(edited)
+    others = torch.arange(tokens.shape[1]) != value
+    torch.testing.assert_close(before[:, others], after[:, others], rtol=0, atol=0)
+    assert not torch.equal(before[:, value], after[:, value])
+    torch.testing.assert_close(*last, rtol=0, atol=0)
+    # An observation token does reach later predictions (the mask hides values only).
+    edited[:, w] = (tokens[:, w] + 5) % 16
+    with torch.no_grad():
+        assert not torch.equal(model(edited)[:, -1], before[:, -1])
+
+
 def test_beam_search_finds_the_best_sequence_a_greedy_plan_misses() -> None:
     # One observation token (always bin 0), one action token of 4 bins, a reward and a value
     # (always 0). Reward bins' centres 0, 1, 3, 10. First step: actions 0-3 pay 0, 1, 1, 3

@@ -11,6 +11,7 @@ TT models whole trajectories as one token sequence and plans with beam search:
    ``obs_dim + act_dim + 2`` tokens, each dimension with a vocabulary of its own.
 2. A GPT over windows of ``context`` transitions, trained by next-token cross-entropy, action
    tokens weighted ``action_weight`` (the code's 5), reward and value tokens by their weights.
+   The value tokens are predicted but never attended to (the code masks them as keys).
 3. Planning (the code's ``beam_plan``), afresh at every env step from the last
    ``context_transitions`` transitions and the current observation: for ``horizon`` steps,
    each of the ``beam`` kept sequences is extended ``expand`` times by sampled action tokens,
@@ -40,7 +41,9 @@ Deviations from the paper and its public code (for a small, CPU-sized implementa
   "mean"``). During the search the sequence is cropped by whole transitions from the front
   only where it outgrows the GPT's window (the code crops it to ``max_context_transitions``).
 * The previous transition's reward token is replaced with the reward the env returned; its
-  value token is the one the plan predicted (the code writes a placeholder, 1e6, there).
+  value token is the one the plan predicted (the code writes a placeholder, 1e6, there). No
+  token attends to a value token, in training or planning, as in the code's attention mask
+  (``TrajectoryModel.value_keys``), so neither choice reaches a prediction.
 * Defaults sized for CPU (``TtConfig``): beam 8 and horizon 3, against the code's locomotion
   planning (horizon 15, beam 128, expand 2, from its ``config/offline.py``).
 """
@@ -141,9 +144,17 @@ class TrajectoryModel(nn.Module):
         column = torch.arange(tokens.shape[1], device=tokens.device) % self.width  # [L]
         return self.embed(tokens + column * self.config.n_bins)[None]
 
+    def value_keys(self, length: int, device: torch.device) -> torch.Tensor:
+        """[L] bool: the value-to-go tokens of a sequence that starts at a transition, which no
+        token attends to (the code's ``mask previous value estimates``): a past transition's
+        value is its episode's future return, hindsight that a plan cannot have at test time.
+        Read, it would let the model copy the data's outcomes into its own predictions."""
+        return torch.arange(length, device=device) % self.width == self.width - 1
+
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """tokens [B, L] -> logits [B, L, n_bins] of the token after each one."""
-        h = self.gpt(self.embed_tokens(tokens))[0]  # [B, L, d]
+        blocked = self.value_keys(tokens.shape[1], tokens.device)
+        h = self.gpt(self.embed_tokens(tokens), blocked=blocked)[0]  # [B, L, d]
         nxt = (torch.arange(tokens.shape[1], device=tokens.device) + 1) % self.width  # [L]
         return torch.einsum("bld,ldn->bln", h, self.head_weight[nxt]) + self.head_bias[nxt]
 
@@ -152,7 +163,8 @@ class TrajectoryModel(nn.Module):
         the last block); impossible bins (discrete actions beyond n) at -inf."""
         length = tokens.shape[1]
         read = torch.full((len(tokens),), length - 1, device=tokens.device)
-        h = self.gpt(self.embed_tokens(tokens), read=read)[0]  # [B, d]
+        blocked = self.value_keys(length, tokens.device)
+        h = self.gpt(self.embed_tokens(tokens), read=read, blocked=blocked)[0]  # [B, d]
         c = length % self.width
         logits = h @ self.head_weight[c] + self.head_bias[c]
         return logits.masked_fill(~self.valid[c], float("-inf"))

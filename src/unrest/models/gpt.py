@@ -4,6 +4,9 @@ Token embeddings come in as ``[K, B, L, n_embd]`` (K ensemble members, K = 1 for
 model); the trunk adds a position encoding and runs pre-LayerNorm blocks with fused causal
 attention (``F.scaled_dot_product_attention(is_causal=True)``). Members never mix: they are
 folded into the batch axis for attention and kept apart by member-batched weights elsewhere.
+
+``blocked`` ([L] bool, optional): tokens that no token may attend to, on top of the causal
+mask (the Trajectory Transformer hides its value-to-go tokens this way; ``baselines.tt``).
 """
 
 from __future__ import annotations
@@ -56,19 +59,24 @@ class CausalSelfAttention(nn.Module):
         self.proj = MemberLinear(n_members, cfg.n_embd, cfg.n_embd)
         self.resid_drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # x: [K, B, L, d]
+    def forward(self, x: torch.Tensor, blocked: torch.Tensor | None = None) -> torch.Tensor:
+        # x: [K, B, L, d]; blocked: [L] bool or None
         k_, b, length, d = x.shape
         q, k, v = self.qkv(x).split(d, dim=-1)
 
         def heads(t: torch.Tensor) -> torch.Tensor:  # -> [K * B, n_head, L, d / n_head]
             return t.reshape(k_ * b, length, self.n_head, d // self.n_head).transpose(1, 2)
 
+        mask = None
+        if blocked is not None:
+            causal = torch.ones(length, length, dtype=torch.bool, device=x.device).tril()
+            mask = causal & ~blocked[None, :length]  # [L, L]
         y = F.scaled_dot_product_attention(
             heads(q),
             heads(k),
             heads(v),
-            is_causal=True,
+            attn_mask=mask,
+            is_causal=mask is None,
             dropout_p=self.dropout if self.training else 0.0,
         )
         y = y.transpose(1, 2).reshape(k_, b, length, d)
@@ -85,11 +93,13 @@ class Block(nn.Module):
         self.fc_proj = MemberLinear(n_members, 4 * cfg.n_embd, cfg.n_embd)
         self.mlp_drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.ln1(x))
+    def forward(self, x: torch.Tensor, blocked: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.ln1(x), blocked)
         return x + self.mlp_drop(self.fc_proj(F.gelu(self.fc(self.ln2(x)))))
 
-    def forward_read(self, x: torch.Tensor, read: torch.Tensor) -> torch.Tensor:
+    def forward_read(
+        self, x: torch.Tensor, read: torch.Tensor, blocked: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """The block's output at one token per window only: ``[K, B, L, d]`` -> ``[K, B, d]``.
 
         ``read`` [B] is the token index per window. Keys and values are still computed for
@@ -107,6 +117,8 @@ class Block(nn.Module):
         kv = torch.baddbmm(bias[:, None, d:], h.reshape(k_, b * length, d), w[:, :, d:])
         key, value = kv.reshape(k_ * b, length, 2, attn.n_head, d // attn.n_head).unbind(2)
         allowed = torch.arange(length, device=x.device)[None, :] <= read[:, None]  # [B, L]
+        if blocked is not None:
+            allowed = allowed & ~blocked[None, :length]
         mask = allowed.expand(k_, b, length).reshape(k_ * b, 1, 1, length)
         y = F.scaled_dot_product_attention(
             q.reshape(k_ * b, 1, attn.n_head, d // attn.n_head).transpose(1, 2),
@@ -147,26 +159,31 @@ class GPT(nn.Module):
         saved = x.numel() * x.element_size() * SAVED_PER_BLOCK * len(self.blocks)
         return saved > CHECKPOINT_ABOVE_BYTES
 
-    def forward(self, tokens: torch.Tensor, read: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        tokens: torch.Tensor,
+        read: torch.Tensor | None = None,
+        blocked: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """``read`` [B] (token index per window): return only ``[K, B, d]`` at those tokens,
         skipping the last block's work on every other token (same values as indexing the
-        full output)."""
+        full output). ``blocked`` [L] bool: tokens no token attends to (module docstring)."""
         x = self.drop(self.positions(tokens))
         if read is None:
             if self.training and torch.is_grad_enabled() and self._large(x):
                 for block in self.blocks:
-                    x = checkpoint(block, x, use_reentrant=False)
+                    x = checkpoint(block, x, blocked, use_reentrant=False)
             else:
                 for block in self.blocks:
-                    x = block(x)
+                    x = block(x, blocked)
             return self.ln_f(x)
         # Tokens after the last read one cannot influence it (causal): drop them.
         x = x[:, :, : int(read.max()) + 1]
         *first, last = self.blocks
         for block in first:
-            x = block(x)
+            x = block(x, blocked)
         assert isinstance(last, Block)
-        return self.ln_f(last.forward_read(x, read))
+        return self.ln_f(last.forward_read(x, read, blocked))
 
 
 def interleave(*streams: torch.Tensor) -> torch.Tensor:
