@@ -215,19 +215,16 @@ def test_config_has_help_and_round_trips() -> None:
     assert all(h.split(" (default")[0].strip() for h in helps.values())
     assert from_dict(TtConfig, to_dict(TtConfig())) == TtConfig()
     assert (TtConfig().n_bins, TtConfig().action_weight, TtConfig().beam) == (100, 5.0, 8)
+    assert TtConfig().context_transitions == 5  # the code's; the tiny preset plans from 0
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="not met yet: data seed 0, evaluation seeds 300-399 gave TT -0.04 against BC 0.64 "
-    "(the sanity's 3 seeds: TT -0.45, BC -0.59); cause not examined. Strict: the day TT "
-    "meets the bar this reports XPASS as a failure, so the mark is taken off",
-    strict=True,
-)
 @pytest.mark.timeout(3600)  # two tiny fits of the junction and TT's beam search on a shared CPU
 def test_tt_returns_at_least_bc_on_the_toy_junction(tmp_path: Path) -> None:
-    # results/sanity/README.md: the value token ranks the decision window's gamble below
-    # slowing down, so the planner should do at least as well as cloning the expert mix.
+    # results/sanity/README.md: planning from the current observation (the tiny preset), the
+    # planner keeps to the careful drivers' actions at the cross vehicle's appearance, so it
+    # should do at least as well as cloning the expert mix. Before the value mask and the
+    # preset's history of 0: TT -0.04 against BC 0.64 here.
     bc = tiny_return("unrest/ToyDriving-v0", 400, "bc", tmp_path)
     tt = tiny_return("unrest/ToyDriving-v0", 400, "tt", tmp_path)
     print(f"toy junction: TT {tt:.2f}, BC {bc:.2f}")

@@ -362,13 +362,16 @@ class TtPolicy:
     def __init__(
         self, model: TrajectoryModel, norm: NormStats, action_spec: ActionSpec, n_envs: int,
         device: torch.device, beam: int | None = None, horizon: int | None = None,
-        expand: int | None = None,
+        expand: int | None = None, context_transitions: int | None = None,
     ) -> None:  # fmt: skip
         cfg = model.config
         self.model, self.norm, self.spec, self.n = model.eval(), norm, action_spec, n_envs
         self.device = device
         self.beam, self.horizon = beam or cfg.beam, horizon or cfg.horizon
         self.expand = expand or cfg.expand
+        self.context_transitions = (
+            cfg.context_transitions if context_transitions is None else context_transitions
+        )
         self.rngs = [np.random.default_rng(row) for row in range(n_envs)]
         self.history: list[torch.Tensor] = [self._empty() for _ in range(n_envs)]
         self.info: dict[str, np.ndarray] = {}
@@ -393,7 +396,7 @@ class TtPolicy:
         obs_bins = encode(m.edges[:o], states)  # [N, obs_dim]
         reward = torch.as_tensor(np.asarray(rewards, np.float32), device=self.device)
         reward_bins = encode(m.edges[o + a : o + a + 1], reward[:, None])[:, 0]  # [N]
-        keep = m.config.context_transitions * width
+        keep = self.context_transitions * width
         prefixes = []
         for row in range(self.n):
             past = self.history[row].clone()
@@ -432,13 +435,14 @@ def load_tt_policy(
     device: torch.device, **overrides: Any,
 ) -> TtPolicy:  # fmt: skip
     """The fitted TT in ``directory`` as a ``BatchPolicy``; ``overrides``: ``beam``,
-    ``horizon`` and ``expand`` (defaults: the run's config). ``deterministic``, which every
+    ``horizon``, ``expand`` and ``context_transitions`` (defaults: the run's config). ``deterministic``, which every
     evaluation may pass, is accepted and has no effect: the action is always the best plan's
     first, the plans drawn from each episode's seed."""
     overrides.pop("deterministic", None)
-    unknown = set(overrides) - {"beam", "horizon", "expand"}
+    known = {"beam", "horizon", "expand", "context_transitions"}
+    unknown = set(overrides) - known
     if unknown:
-        raise ValueError(f"TT takes the overrides beam, horizon and expand, not {unknown}")
+        raise ValueError(f"TT takes the overrides {', '.join(sorted(known))}, not {unknown}")
     model, doc = load_tt(directory, device)
     saved = ActionSpec.from_json(doc["spec"]["action_spec"])
     if saved != action_spec:

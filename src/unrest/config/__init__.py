@@ -146,7 +146,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         # and on seed 0's fit, dev seeds 900000-900049 (not the evaluation seeds), 0/50
         # crashes at 3 against 9/50 at 5 (results/sanity/README.md).
         "splt": {"gpt": _TINY_GPT, "train": _TINY_TRAIN, "horizon": 3},
-        "tt": {"train": _TINY_TRAIN, "gpt": _TINY_GPT, "n_bins": 32, "context": 6},
+        # TT plans from the current observation alone at tiny (the code: the last 5
+        # transitions). On the toy junction's data, dev seeds 900000+ (not the evaluation
+        # seeds), a tiny TT planning from its history copies the cruise action at the cross
+        # vehicle's appearance (its value token does not yet rank actions): return 0.59 / -0.57
+        # with a 7% / 23% crash rate on data seeds 0 / 1, against 0.78 / 0.70 and none from the
+        # observation alone (results/sanity/README.md).
+        "tt": {"train": _TINY_TRAIN, "gpt": _TINY_GPT, "n_bins": 32, "context": 6,
+               "context_transitions": 0},  # fmt: skip
     },
     "small": {
         "returns": {"gpt": _SMALL_GPT, "train": _SMALL_TRAIN},
