@@ -6,10 +6,12 @@ import csv
 import json
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from unrest.config import ConfigError
+from unrest.evaluation.evaluate import ExpertPolicy
 from unrest.pipeline.benchmark import (
     ENTRIES,
     EXPERT,
@@ -17,6 +19,8 @@ from unrest.pipeline.benchmark import (
     Entry,
     Scale,
     entry_config,
+    episodes_of,
+    evaluation_files,
     markdown_table,
     record_suite,
     reuse_stages,
@@ -80,6 +84,31 @@ def test_a_scale_replaces_the_suites_sizes_and_every_models_steps() -> None:
     assert config.marwil.train.steps == 300 and config.predictor.network_steps == 7
     assert config.policy.gpt.n_embd == 32  # the tiny preset
     assert scaled(paper, Scale()) == paper
+    assert (paper.eval_episodes, paper.side_eval_episodes) == (30, 10)  # issue 11
+    side = scaled(paper, Scale(side_eval_episodes=3))
+    assert (side.eval_episodes, side.side_eval_episodes) == (30, 3)
+
+
+def test_table_1_entries_get_more_episodes_and_share_the_first_with_the_rest(
+    tmp_path: Path,
+) -> None:
+    suite = SUITES["paper"]
+    by_table = {e.table: e for e in suite.entries}
+    counts = {t: episodes_of(suite, e) for t, e in by_table.items()}
+    assert counts == {"main": 30, "ablation": 10, "variants": 10, "sensitivity": 10}
+    assert episodes_of(suite, None) == 30  # the expert, last row of Table 1
+
+    def files(name: str, table: str) -> list[Any]:
+        return evaluation_files(
+            suite, name, ExpertPolicy(), 2, tmp_path, {}, episodes_of(suite, by_table[table])
+        )
+
+    main, ablation = files("UNREST", "main"), files("w/o ensemble", "ablation")
+    assert [f.episodes for f in main] == [15] * 4 and [f.episodes for f in ablation] == [5] * 4
+    # The same settings but the policy: episode i of each is the same route, seed and traffic.
+    for a, b in zip(main, ablation, strict=True):
+        assert (a.setting.env_id, a.setting.env_kwargs, a.setting.seed) == (
+            b.setting.env_id, b.setting.env_kwargs, b.setting.seed)  # fmt: skip
 
 
 def test_a_results_directory_refuses_another_scale_and_keeps_its_seeds(tmp_path: Path) -> None:

@@ -109,8 +109,17 @@ def benchmark(
         typer.Option(
             "--eval-episodes",
             min=1,
-            help="evaluation episodes per scenario and seed, split "
-            "over its weathers (smoke: 2, paper: 10)",
+            help="evaluation episodes per scenario and seed for Table 1's methods and the "
+            "expert, split over its weathers (smoke: 2, paper: 30)",
+        ),
+    ] = None,
+    side_eval_episodes: Annotated[
+        int | None,
+        typer.Option(
+            "--side-eval-episodes",
+            min=1,
+            help="evaluation episodes per scenario and seed for the ablations, variants and "
+            "sensitivity points: the first episodes of Table 1's (smoke: 2, paper: 10)",
         ),
     ] = None,
     set_: Annotated[
@@ -126,14 +135,17 @@ def benchmark(
 ) -> None:
     """Train every method, ablation and variant on the town dataset, evaluate each on the
     training town and on the new town over seeds, and write the paper's tables. --preset,
-    --steps, --collect-episodes, --eval-episodes and --set scale a suite to the machine; the
-    results directory records them in suite.json and refuses to be resumed with others."""
+    --steps, --collect-episodes, --eval-episodes, --side-eval-episodes and --set scale a suite
+    to the machine; the results directory records them in suite.json and refuses to be
+    resumed with others."""
     from unrest.pipeline.benchmark import Scale, run_benchmark
 
     seed_list = [int(s) for s in seeds.split(",") if s.strip()]
     if not seed_list:
         raise ConfigError("--seeds: give at least one seed")
-    scale = Scale(preset, steps, collect_episodes, eval_episodes, tuple(set_ or ()))
+    scale = Scale(
+        preset, steps, collect_episodes, eval_episodes, tuple(set_ or ()), side_eval_episodes
+    )
     tables = run_benchmark(
         suite,
         seed_list,

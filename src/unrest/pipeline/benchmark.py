@@ -81,7 +81,8 @@ class Entry:
 class Suite:
     name: str
     collect_episodes: int
-    eval_episodes: int  # per scenario and seed
+    eval_episodes: int  # per scenario and seed, for Table 1's entries and the expert
+    side_eval_episodes: int  # per scenario and seed, for the ablations, variants and sensitivity
     preset: str
     settings: tuple[str, ...]  # applied to every entry
     env_kwargs: tuple[tuple[str, Any], ...]  # shared by collection and evaluation
@@ -141,7 +142,7 @@ BASE_SWEEP = {"H": 100.0, "eps quantile": 0.95}
 # The town runs at 10 Hz for minutes: the paper's c = 20 and H = 100 apply as they are.
 SUITES = {
     "smoke": Suite(
-        name="smoke", collect_episodes=24, eval_episodes=2, preset="tiny",
+        name="smoke", collect_episodes=24, eval_episodes=2, side_eval_episodes=2, preset="tiny",
         settings=(*(f"{m}.train.steps=150" for m in TRAINED_MODELS),
                   "segmentation.eps_quantile=0.95", "predictor.network_steps=100",
                   # SPLT plans 4 plans 1 step ahead, not 32 x 3, on the towns' long episodes
@@ -152,7 +153,9 @@ SUITES = {
         scenarios=SCENARIOS, entries=ENTRIES,
     ),
     "paper": Suite(
-        name="paper", collect_episodes=400, eval_episodes=10, preset="paper",
+        # Issue 11: >= 30 episodes per scenario and seed for Table 1, >= 10 for the rest.
+        name="paper", collect_episodes=400, eval_episodes=30, side_eval_episodes=10,
+        preset="paper",
         settings=(*(f"{m}.train.max_steps=20000" for m in TRAINED_MODELS),
                   "policy.train.max_steps=40000", "segmentation.eps_quantile=0.95"),
         env_kwargs=(), scenarios=SCENARIOS, entries=ENTRIES,
@@ -171,13 +174,15 @@ METRICS = (
 @dataclass(frozen=True)
 class Scale:
     """Overrides of a suite's size, so that one suite runs at the scale a machine allows
-    (``unrest benchmark --preset --steps --collect-episodes --eval-episodes --set``)."""
+    (``unrest benchmark --preset --steps --collect-episodes --eval-episodes --set
+    --side-eval-episodes``)."""
 
     preset: str | None = None  # None keeps the suite's
     steps: int | None = None  # optimiser steps of every trained model
     collect_episodes: int | None = None
-    eval_episodes: int | None = None  # per scenario and seed
+    eval_episodes: int | None = None  # per scenario and seed, Table 1
     settings: tuple[str, ...] = ()  # --set assignments applied to every entry, last
+    side_eval_episodes: int | None = None  # per scenario and seed, the other tables
 
 
 def scaled(suite: Suite, scale: Scale) -> Suite:
@@ -189,6 +194,7 @@ def scaled(suite: Suite, scale: Scale) -> Suite:
         preset=scale.preset or suite.preset,
         collect_episodes=scale.collect_episodes or suite.collect_episodes,
         eval_episodes=scale.eval_episodes or suite.eval_episodes,
+        side_eval_episodes=scale.side_eval_episodes or suite.side_eval_episodes,
         settings=tuple(settings),
     )
 
@@ -200,6 +206,7 @@ def describe_suite(suite: Suite) -> dict[str, Any]:
         "preset": suite.preset,
         "collect_episodes": suite.collect_episodes,
         "eval_episodes": suite.eval_episodes,
+        "side_eval_episodes": suite.side_eval_episodes,
         "settings": list(suite.settings),
         "env_kwargs": {k: list(v) if isinstance(v, tuple) else v for k, v in suite.env_kwargs},
         "scenarios": [
@@ -298,7 +305,9 @@ def run_benchmark(
     files = [
         f
         for name, seed, recipe in recipes
-        for f in evaluation_files(suite, name, recipe, seed, out, env_kwargs)
+        for f in evaluation_files(
+            suite, name, recipe, seed, out, env_kwargs, episodes_of(suite, entries.get(name))
+        )
     ]
     evaluate_files(
         files,
@@ -338,13 +347,28 @@ def fitted_run(
     return run
 
 
+def episodes_of(suite: Suite, entry: Entry | None) -> int:
+    """Evaluation episodes per scenario and seed of an entry (None: the expert, in Table 1)."""
+    main = entry is None or entry.table == "main"
+    return suite.eval_episodes if main else suite.side_eval_episodes
+
+
 def evaluation_files(
-    suite: Suite, name: str, recipe: PolicyRecipe, seed: int, out: Path, env_kwargs: dict[str, Any]
+    suite: Suite,
+    name: str,
+    recipe: PolicyRecipe,
+    seed: int,
+    out: Path,
+    env_kwargs: dict[str, Any],
+    episodes: int,
 ) -> list[ResultsFile]:
-    """Per scenario and weather of the suite, the results file of one entry and seed."""
+    """Per scenario and weather of the suite, the results file of one entry and seed:
+    ``episodes`` per scenario, split evenly over its weathers. Every entry drives the same
+    routes, seeds and traffic (episode i of a file is seeded alike for every entry), so an
+    entry with fewer episodes shares the first ones of one with more."""
     files = []
     for scenario in suite.scenarios:
-        per_weather = max(1, suite.eval_episodes // len(scenario.weathers))
+        per_weather = max(1, episodes // len(scenario.weathers))
         for weather in scenario.weathers:
             path = out / "eval" / slug(name) / scenario.name / f"{weather}_seed_{seed}.jsonl"
             kwargs = {**env_kwargs, "town": scenario.town, "weather": weather}
