@@ -72,12 +72,50 @@ class EgoConfig:
 
 
 @dataclass(frozen=True)
+class HazardConfig:
+    """Misbehaviour injected into the "stochastic" town (ours, calibrated by
+    ``scripts/town_calibration.py`` so that the autopilot's driving score falls to about the
+    paper's CARLA autopilot's 74-75, most of the lost score caused by others; ``hazards.py``).
+
+    Once a second, near the ego: a follower closing in on it may look away (keeps its speed,
+    blind to what is ahead), its leader may brake hard for no reason, and at a junction where
+    the ego has the right of way the crossing car due there may ignore it (and a red light).
+    Each driver is drawn for at most once an episode; a probability here is scaled by ``2 a``
+    for a driver of aggressiveness ``a`` (mean 1). Driver types may run early reds (SUMO's
+    ``jmDriveAfterRedTime``), and some walkers cross in front of vehicles that have the right
+    of way. None of it is observed by the ego.
+    """
+
+    distraction_prob: float = 0.2  # a follower closing in on the ego looks away (x 2a)
+    distraction_range: float = 30.0  # m behind the ego, in its lane
+    distraction_closing: float = 1.0  # m/s faster than the ego, to count as closing in
+    distraction_time: tuple[float, float] = (2.0, 4.0)  # s, U(lo, hi), whole seconds
+    brake_rate: float = 0.2  # 1/s while following, that the leader brakes suddenly (x 2a)
+    brake_range: float = 30.0  # m, bumper-to-bumper gap up to which the leader may
+    brake_decel: tuple[float, float] = (5.0, 8.0)  # m/s^2 on dry asphalt, times friction
+    violation_prob: float = 1.0  # per junction on the route: a foe ignores right of way (x 2a)
+    violation_lookahead: float = 25.0  # m before the stop line from where the draw may happen
+    violation_range: float = 60.0  # m, the foe's distance to the junction centre at most
+    violation_time_window: float = 1.5  # s, |foe's - ego's time to the junction| at most
+    violation_waiting_range: float = 15.0  # m from the centre: a standing foe waits at the line
+    violation_time: float = 8.0  # s that a violator ignores right of way and red lights
+    red_runner_share: float = 0.3  # share of driver types that run the first s of a red
+    red_runner_time: tuple[float, float] = (1.0, 4.0)  # s of red still driven through
+    reckless_walker_share: float = 0.3  # share of walkers crossing in front of priority cars
+    blame_memory: float = 2.0  # s after a misbehaviour ends that its driver is still to blame
+
+
+@dataclass(frozen=True)
 class TrafficConfig:
     """Background traffic; per-agent types are drawn each episode and hidden from the ego.
 
     A driver's aggressiveness ``a ~ U(0, 1)`` sets (with independent jitter) its target speed
     factor, visibility, headway, impatience and probability to ignore right of way:
     aggressive drivers are fast, short-sighted and pushy; cautious ones the opposite.
+
+    ``hazards`` None is the "mild" town (the first release's world, reproduced draw for draw);
+    ``TRAFFIC_MODES["stochastic"]`` (the env's default) injects ``HazardConfig``'s
+    misbehaviour and draws the traffic from its own random stream (``env.py``).
     """
 
     vehicles: int = 30  # kept constant: arrivals are replaced
@@ -92,6 +130,18 @@ class TrafficConfig:
     emergency_decel: float = 8.0  # m/s^2 on dry asphalt; times friction
     walk_speed: tuple[float, float] = (0.9, 1.6)  # m/s
     spawn_clearance: float = 25.0  # m, no spawn nearer the ego than this
+    hazards: HazardConfig | None = None  # None: the "mild" town without injected misbehaviour
+    # The stochastic town keeps its traffic around the ego, as CARLA's background activity
+    # does (None: anywhere in the town, the mild town).
+    spawn_radius: float | None = None  # m, vehicles start on an edge whose middle is this near
+    recycle_radius: float | None = None  # m, vehicles farther from the ego are replaced
+
+
+# The env's ``traffic`` argument: which town's traffic (``TownEnv``'s docstring).
+TRAFFIC_MODES: dict[str, TrafficConfig] = {
+    "stochastic": TrafficConfig(hazards=HazardConfig(), spawn_radius=150.0, recycle_radius=250.0),
+    "mild": TrafficConfig(),
+}
 
 
 @dataclass(frozen=True)

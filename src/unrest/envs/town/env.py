@@ -19,6 +19,21 @@ within 8 m before it), more than 30 m from the route, no 0.5 m of progress for 9
 Truncated: route length / 2 m/s + 60 s. The last step's info holds the leaderboard metrics
 (``rules.Referee.episode_metrics``).
 
+Traffic (the ``traffic`` argument): "stochastic" (the default) is the calibrated town in which
+other agents misbehave (``hazards.py``: distracted followers, sudden braking, right-of-way and
+red-light violations, reckless walkers; all hidden from the ego), so that luck spoils some of
+the autopilot's routes as in the paper's CARLA data; "mild" is the first release's town,
+reproduced draw for draw (same seed, same episode). Each step's ``info["causes"]`` names, per
+entry of ``info["events"]``, who caused it ("ego" or "other", the rule in ``hazards.py``); the
+last step's metrics count the infractions others caused.
+
+Randomness: in the mild town every draw comes from the env's generator. In the stochastic
+town one draw of it per reset seeds separate streams: the scenario (town, weather, route), the
+ego's control noise, its observation noise, and the traffic (SUMO's seed, driver types,
+spawns, the injected misbehaviour). ``reset(options={"traffic_seed": k})`` re-draws only the
+traffic stream (k = 0 is the default one): same route, same ego noise, other drivers;
+``"ego_seed": k`` likewise re-draws only the ego's control noise.
+
 ``info["revealed"]`` is always False: the hidden driver types never become known to the ego
 at a single step, so the town has no moment of revelation.
 
@@ -40,16 +55,17 @@ from unrest.envs.town.config import (
     TEST_TOWNS,
     TEST_WEATHERS,
     TOWNS,
+    TRAFFIC_MODES,
     TRAIN_TOWNS,
     TRAIN_WEATHERS,
     WEATHERS,
     EgoConfig,
     RouteConfig,
     TaskConfig,
-    TrafficConfig,
     Weather,
 )
 from unrest.envs.town.dynamics import Bicycle
+from unrest.envs.town.hazards import blame
 from unrest.envs.town.perception import Perception, Trip, observe, perceive
 from unrest.envs.town.render import TopDownRenderer
 from unrest.envs.town.rules import EpisodeStats, Referee, speed_profile
@@ -86,6 +102,9 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         route_length: (min, max) m of the ego route (default ``RouteConfig``); shorter
             routes need fewer junctions (one per 100 m of the minimum, at most three).
         vehicles, pedestrians: background traffic kept in the town.
+        traffic: "stochastic" (default) or "mild" (``config.TRAFFIC_MODES``; the module
+            docstring): the calibrated town whose other agents misbehave (rates per second and
+            durations in s in ``config.HazardConfig``), or the first release's town exactly.
     """
 
     # libsumo runs one simulation per process: evaluation steps one town env per process; an
@@ -102,7 +121,10 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         pedestrians: int | None = None,
         ego: EgoConfig | None = None,
         task: TaskConfig | None = None,
+        traffic: str = "stochastic",
     ) -> None:
+        if traffic not in TRAFFIC_MODES:
+            raise ValueError(f"unknown traffic {traffic!r}; choices: {', '.join(TRAFFIC_MODES)}")
         towns = {"train": TRAIN_TOWNS, "test": TEST_TOWNS}.get(town, (town,))
         weathers = {"train": TRAIN_WEATHERS, "test": TEST_WEATHERS}.get(weather, (weather,))
         for t in towns:
@@ -117,7 +139,8 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self.render_mode = render_mode
         self.ego_cfg = ego or EgoConfig()
         self.task = task or TaskConfig()
-        base = TrafficConfig()
+        self.traffic_mode = traffic
+        base = TRAFFIC_MODES[traffic]
         self.traffic = replace(
             base,
             vehicles=base.vehicles if vehicles is None else vehicles,
@@ -139,6 +162,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self.map: TownMap = load_map(self.town_name)
         self.route: Route | None = None
         self.ego = Bicycle(self.ego_cfg, 1.0, np.random.default_rng(0))
+        self._obs_rng = np.random.default_rng(0)  # observation noise (``_streams``), by reset()
         self._perception: Perception | None = None
         self._referee: Referee | None = None
         self._renderer: TopDownRenderer | None = None
@@ -193,7 +217,9 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         """Options: ``route`` (list of edge ids, for scripted scenarios), ``town``,
-        ``weather``, ``traffic`` (False: no background vehicles or pedestrians)."""
+        ``weather``, ``traffic`` (False: no background vehicles or pedestrians),
+        ``traffic_seed`` and ``ego_seed`` (ints >= 0, stochastic town only: re-draw the
+        traffic stream, or the ego's control noise, alone; see the module docstring)."""
         super().reset(seed=seed)
         try:
             return self._reset(options or {})
@@ -201,14 +227,39 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
             self.close()
             raise
 
+    def _streams(self, options: dict[str, Any]) -> tuple[np.random.Generator, ...]:
+        """(scenario, ego noise, observation noise, traffic, hazards) generators: the env's
+        one generator in the mild town; in the stochastic town, streams seeded by one draw
+        ``root`` of it with spawn keys (stream, sub-seed): the ego's sub-seed is the option
+        ``ego_seed``, the traffic's (which the hazards' stream is spawned from) ``traffic_seed``
+        (both 0 by default)."""
+        seeds = {k: int(options.get(k, 0)) for k in ("ego_seed", "traffic_seed")}
+        for k, v in seeds.items():
+            if v < 0:
+                raise ValueError(f"{k} must be >= 0, not {v}")
+        if self.traffic.hazards is None:
+            if any(seeds.values()):
+                raise ValueError("ego_seed / traffic_seed need traffic='stochastic'")
+            rng = self.np_random
+            return rng, rng, rng, rng, rng
+        root = int(self.np_random.integers(2**63 - 1))
+
+        def stream(*key: int) -> np.random.SeedSequence:
+            return np.random.SeedSequence(root, spawn_key=key)
+
+        traffic, hazards = stream(3, seeds["traffic_seed"]).spawn(2)
+        sequences = (stream(0), stream(1, seeds["ego_seed"]), stream(2), traffic, hazards)
+        return tuple(np.random.default_rng(q) for q in sequences)
+
     def _reset(self, options: dict[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:
-        rng = self.np_random
+        rng, ego_rng, self._obs_rng, traffic_rng, hazard_rng = self._streams(options)
         self.town_name = options.get("town", self.towns[int(rng.integers(len(self.towns)))])
         weather = options.get("weather", self.weathers[int(rng.integers(len(self.weathers)))])
         self.weather = WEATHERS[weather]
         self.map = load_map(self.town_name)
         self._perception = None
-        self.sim.start(self.map, self.weather, int(rng.integers(2**31 - 1)), rng)
+        sumo_seed = int(traffic_rng.integers(2**31 - 1))
+        self.sim.start(self.map, self.weather, sumo_seed, traffic_rng, hazard_rng)
         if "route" in options:
             self.route = route_from_edges(self.map, list(options["route"]), self.route_cfg)
         else:
@@ -216,14 +267,15 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         route, task = self.route, self.task
         profile = speed_profile(route, task.curve_lat_accel, task.comfort_decel)
         trip = Trip(self.map, self.weather, self.ego_cfg, route, tuple(profile))
-        self.ego = Bicycle(self.ego_cfg, self.weather.friction, rng)
+        self.ego = Bicycle(self.ego_cfg, self.weather.friction, ego_rng)
         self.ego.reset(route.xs[0], route.ys[0], route.headings[0])
         self._referee = Referee(trip, task)
         depart = self.route_cfg.start_offset + 0.5 * self.ego_cfg.length
         agents = self.sim.add_ego(route, depart, self.ego.state, options.get("traffic", True))
         p = perceive(trip, task, self.ego.state, 0.0, agents, light_state, None)
         self._perception = p
-        return observe(p, rng), {"revealed": False, "town": self.town_name, "weather": weather}
+        info = {"revealed": False, "town": self.town_name, "weather": weather}
+        return observe(p, self._obs_rng), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         if self.sim.taken_over:
@@ -250,15 +302,33 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
             # blocked_time): the episode ends there, blocked, on the last perception (with the
             # ego's own state and the clock moved on).
             p = replace(previous, ego=self.ego.state, time=time)
-            events = ["blocked"]
+            events, reasons = ["blocked"], ["ego"]
         else:
             p = perceive(
                 previous.trip, self.task, self.ego.state, time, agents, light_state, previous
             )
+            self.sim.inject(p)
             events = referee.infractions(previous, p, light_state)
+            reasons = (
+                blame(
+                    events,
+                    referee.contacts,
+                    p.ego,
+                    referee.holds_right_of_way(p),
+                    self.sim.hazards,
+                    self.sim.steps,
+                    self.task,
+                )
+                if events
+                else []
+            )
         self._perception = p
-        reward, terminated, truncated, info = referee.judge(p, events, steer_target)
-        obs = observe(p, self.np_random)
+        causes = [r.split(":")[0] for r in reasons]
+        reward, terminated, truncated, info = referee.judge(p, events, steer_target, causes)
+        events = info["events"]
+        if events:  # why "other" (hazards.blame), parallel to events, for diagnosis
+            info["cause_reasons"] = reasons + ["ego"] * (len(events) - len(reasons))
+        obs = observe(p, self._obs_rng)
         return obs, reward, terminated, truncated, {"revealed": False, **info}
 
     # --------------------------------------------------------------------------- render

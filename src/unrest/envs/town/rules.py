@@ -2,8 +2,10 @@
 reward terms, when an episode ends, and its CARLA leaderboard 1.0 metrics.
 
 A ``Referee`` judges one episode from the ego's perceptions: ``infractions`` between two
-consecutive ones, then ``judge`` adds the route-ending events, scores the step and keeps the
-``EpisodeStats`` that the last step's metrics are computed from.
+consecutive ones (keeping the agent of each collision and whether the ego entered each junction
+holding the right of way, which ``hazards.blame`` labels the causes with), then ``judge`` adds
+the route-ending events, scores the step and keeps the ``EpisodeStats`` that the last step's
+metrics are computed from.
 """
 
 from __future__ import annotations
@@ -22,10 +24,11 @@ from unrest.envs.town.geometry import (
     paved_raster,
     wrap_angle,
 )
-from unrest.envs.town.perception import STOP_SIGNAL_STATES, Perception, Trip
+from unrest.envs.town.perception import STOP_SIGNAL_STATES, Agent, Perception, Trip
 from unrest.envs.town.world import SPACING, Route, StopLine
 
 RED_STATES = frozenset("rRu")  # crossing the stop line on these is running a red light
+PRIORITY_GREEN = "G"  # the light state of a link that has the right of way over all foes
 
 
 def speed_profile(route: Route, lat_accel: float, decel: float) -> list[float]:
@@ -72,6 +75,7 @@ class EpisodeStats:
     best_s: float = 0.0  # m, farthest route arc length reached
     last_progress_time: float = 0.0  # s, when best_s last grew by progress_epsilon
     infractions: dict[str, int] = field(default_factory=dict)  # event -> count
+    by_others: dict[str, int] = field(default_factory=dict)  # event -> count caused by others
     termination: str = ""  # the event that ended the episode, "" while it runs
 
 
@@ -84,6 +88,10 @@ class Referee:
         self.max_time = trip.route.length / task.min_mean_speed + task.time_slack  # s
         self._paved = paved_raster(trip.town.name)
         self._prev_steer_target = 0.0  # rad, for r_action
+        self.contacts: dict[str, Agent] = {}  # collision event of the last step -> its agent
+        # Index of route.stops -> whether the ego crossed that stop line holding the right of
+        # way: on a priority road, on a priority green, or at an all-way stop it had stood at.
+        self.entered_with_priority: dict[int, bool] = {}
 
     def infractions(
         self, previous: Perception, p: Perception, light_state: Callable[[StopLine], str]
@@ -92,18 +100,21 @@ class Referee:
         lines crossed on red (``light_state`` of the link) or at an unserved stop sign."""
         st, c = p.ego, self.trip.ego
         events: list[str] = []
+        self.contacts = {}
         ego_box: Box = (st.x, st.y, st.yaw, c.length, c.width)
         reach = 0.5 * math.hypot(c.length, c.width)
         for a in p.vehicles:
             near = math.hypot(a.x - st.x, a.y - st.y) < reach + 0.5 * math.hypot(a.length, a.width)
             if near and boxes_overlap(ego_box, a.box):
                 events.append("collision_vehicle")
+                self.contacts["collision_vehicle"] = a
                 break
         # A walker stepping into the standing ego is not the ego's collision: SUMO's walkers
         # do not see vehicles that stand on crossings and walk through them.
         for a in p.pedestrians if st.speed > 0.0 else ():
             if math.hypot(a.x - st.x, a.y - st.y) < reach + 0.5 and boxes_overlap(ego_box, a.box):
                 events.append("collision_pedestrian")
+                self.contacts["collision_pedestrian"] = a
                 break
         if off_paved(self._paved, box_corners(ego_box)):
             events.append("collision_static")
@@ -111,19 +122,38 @@ class Referee:
         prev_front = previous.s + 0.5 * c.length
         front = p.s + 0.5 * c.length
         for k, stop in enumerate(self.trip.route.stops):
-            if prev_front < stop.s <= front and abs(p.lateral) < 5.0:
+            if not prev_front < stop.s <= front:
+                continue
+            state = light_state(stop) if stop.control == "light" else ""
+            allway = self.trip.town.junctions[stop.junction].type == "allway_stop"
+            self.entered_with_priority[k] = (
+                stop.control == "major"
+                or state == PRIORITY_GREEN
+                or (stop.control == "stop" and allway and k in p.served_stops)
+            )
+            if abs(p.lateral) < 5.0:
                 if stop.control == "light":
-                    if light_state(stop) in RED_STATES:
+                    if state in RED_STATES:
                         events.append("red_light")
                 elif stop.control == "stop" and k not in p.served_stops:
                     events.append("stop_sign")
         return events
 
+    def holds_right_of_way(self, p: Perception) -> bool:
+        """Whether the ego is inside a junction (front past its stop line, rear not past its
+        exit) that it entered holding the right of way."""
+        half = 0.5 * self.trip.ego.length
+        for k, stop in enumerate(self.trip.route.stops):
+            if stop.s <= p.s + half and p.s - half <= stop.s_exit:
+                return self.entered_with_priority.get(k, False)
+        return False
+
     def judge(
-        self, p: Perception, events: list[str], steer_target: float
+        self, p: Perception, events: list[str], steer_target: float, causes: list[str]
     ) -> tuple[float, bool, bool, dict[str, Any]]:
-        """Add the route-ending events to this step's ``events``, count them and score the
-        step: (reward, terminated, truncated, info with the reward terms, the events and, at
+        """Add the route-ending events to this step's ``events`` (and the ego as their cause
+        to ``causes``, "ego" or "other" per event), count them and score the step: (reward,
+        terminated, truncated, info with the reward terms, the events, their causes and, at
         the episode's end, ``episode_metrics``)."""
         task, s = self.task, self.stats
         s.steps += 1
@@ -135,8 +165,11 @@ class Referee:
             events.append("route_deviation")
         if p.time - s.last_progress_time > task.blocked_time and "blocked" not in events:
             events.append("blocked")
-        for e in events:
+        causes = causes + ["ego"] * (len(events) - len(causes))
+        for e, cause in zip(events, causes, strict=True):
             s.infractions[e] = s.infractions.get(e, 0) + 1
+            if cause == "other":
+                s.by_others[e] = s.by_others.get(e, 0) + 1
         violation = any(e in PENALTY for e in events)
         terminated = arrived or bool(events)
         truncated = not terminated and p.time >= self.max_time
@@ -144,7 +177,7 @@ class Referee:
         terms = self._reward_terms(p, steer_target, arrived, violation)
         reward = float(sum(terms.values()))
         s.episode_return += reward
-        info: dict[str, Any] = {"reward_terms": terms, "events": events}
+        info: dict[str, Any] = {"reward_terms": terms, "events": events, "causes": causes}
         if terminated or truncated:
             s.termination = "destination" if arrived else (events[0] if events else "time_limit")
             info.update(self.episode_metrics())
@@ -169,7 +202,12 @@ class Referee:
         return terms
 
     def episode_metrics(self) -> dict[str, Any]:
-        """The CARLA leaderboard 1.0 metrics of the episode so far (RC and DS in %)."""
+        """The CARLA leaderboard 1.0 metrics of the episode so far (RC and DS in %), and who
+        caused the infractions (``hazards.blame``): ``infractions_by_others`` counts those of
+        ``infractions`` that another agent caused (the rest are the ego's),
+        ``caused_by_others`` their total, and ``loss_cause`` who caused the infraction that
+        ended the episode ("other", "ego"; "ego" too for a time limit, "" at the
+        destination)."""
         s, route = self.stats, self.trip.route
         completion = 100.0 * min(1.0, s.best_s / route.length) if route.length else 0.0
         if s.termination == "destination":
@@ -185,6 +223,11 @@ class Referee:
             "infraction_penalty": penalty,
             "driving_score": completion * penalty,
             "infractions": {k: s.infractions.get(k, 0) for k in (*PENALTY, *ROUTE_ENDING_EVENTS)},
+            "infractions_by_others": {
+                k: s.by_others.get(k, 0) for k in (*PENALTY, *ROUTE_ENDING_EVENTS)
+            },
+            "caused_by_others": sum(s.by_others.values()),
+            "loss_cause": self._loss_cause(),
             "normalized_reward": s.episode_return / max(1, s.steps),
             "episode_return": s.episode_return,
             "episode_length": s.steps,
@@ -193,3 +236,9 @@ class Referee:
             "town": self.trip.town.name,
             "weather": self.trip.weather.name,
         }
+
+    def _loss_cause(self) -> str:
+        s = self.stats
+        if s.termination == "destination" and not s.infractions:
+            return ""
+        return "other" if s.termination in s.by_others else "ego"

@@ -3,8 +3,9 @@
 Every step the env's ego (a kinematic bicycle, ``dynamics.Bicycle``) is placed into SUMO with
 ``moveToXY`` so that the simulated traffic reacts to it, then SUMO advances 0.1 s. The traffic:
 per-episode driver types hidden from the ego (``config.TrafficConfig``), vehicles and walkers
-spawned away from the ego and topped up every second, and drivers who notice the ego at
-junctions only within their visibility range.
+spawned away from the ego and topped up every second, drivers who notice the ego at
+junctions only within their visibility range and, in the "stochastic" town, the misbehaviour
+of ``hazards.py`` injected at the same 1 s cadence.
 
 libsumo holds one simulation per process: only one ``Simulation`` may be open per process (a
 second one raises at start); parallel environments are processes. SUMO's conventions (angles
@@ -28,7 +29,14 @@ import sumo
 
 from unrest.envs.town.config import DT, EgoConfig, TrafficConfig, Weather
 from unrest.envs.town.dynamics import EgoState
-from unrest.envs.town.perception import CONTEXT_RANGE, PEDESTRIAN_SIZE, Agent, Scene
+from unrest.envs.town.hazards import RECKLESS_WALKER, Hazards, driver_type_attributes, walker_type
+from unrest.envs.town.perception import (
+    CONTEXT_RANGE,
+    PEDESTRIAN_SIZE,
+    Agent,
+    Perception,
+    Scene,
+)
 from unrest.envs.town.world import (
     Lane,
     Route,
@@ -63,6 +71,18 @@ def _sidewalks(town: str) -> tuple[Lane, ...]:
     return tuple(
         town_map.lanes[k] for k in sorted(town_map.lanes) if town_map.lanes[k].kind == "sidewalk"
     )
+
+
+@functools.cache
+def _edge_starts(town: str) -> tuple[list[str], np.ndarray]:
+    """The town's edge ids (sorted) and the midpoints of their first lanes, ``[E, 2]`` m."""
+    town_map = load_map(town)
+    ids = sorted(town_map.edges)
+    mids = []
+    for e in ids:
+        shape = town_map.lanes[town_map.edges[e][2][0]].shape
+        mids.append(shape[len(shape) // 2])
+    return ids, np.asarray(mids)
 
 
 def _vehicle(
@@ -103,7 +123,10 @@ class Simulation:
         self.map: TownMap | None = None
         self.rng = np.random.default_rng(0)  # the env's generator: spawns draw from it
         self.driver_visibility: list[float] = []  # m, per driver type (hidden from the ego)
+        self.driver_aggressiveness: list[float] = []  # in [0, 1], per driver type (hidden)
         self.vehicle_type: dict[str, int] = {}  # vehicle id -> its driver type
+        self.vehicle_aggressiveness: dict[str, float] = {}  # vehicle id -> its driver's a
+        self.hazards: Hazards | None = None  # the injected misbehaviour ("stochastic" only)
         self._ignoring: dict[str, bool] = {}  # vehicle id -> whether it ignores the ego now
         self._spawned = 0
         self._persons = 0
@@ -136,7 +159,7 @@ class Simulation:
         tc, w, rng = self.traffic, weather, self.rng
         n = max(1, 2 * tc.vehicles)
         lines = ["<additional>"]
-        self.driver_visibility = []
+        self.driver_visibility, self.driver_aggressiveness = [], []
         for k in range(n):
             a = float(rng.uniform())
             j = rng.uniform(-0.15, 0.15, 5)
@@ -146,14 +169,18 @@ class Simulation:
             min_gap = lerp(tc.min_gap, 1.0 - a + j[3])
             ignore = lerp(tc.ignore_foe_prob, a * a + j[4])
             sigma = min(1.0, lerp(tc.sigma, float(rng.uniform())) + w.imperfection)
+            extra = "" if tc.hazards is None else driver_type_attributes(tc.hazards, rng)
             self.driver_visibility.append(visibility)
+            self.driver_aggressiveness.append(a)
             lines.append(
                 f'<vType id="d{k}" speedFactor="{speed_factor:.3f}" tau="{tau:.3f}" '
                 f'minGap="{min_gap:.3f}" sigma="{sigma:.3f}" impatience="{a:.3f}" '
                 f'decel="{tc.decel * w.friction:.3f}" '
                 f'emergencyDecel="{tc.emergency_decel * w.friction:.3f}" '
-                f'jmIgnoreFoeProb="{ignore:.3f}" jmIgnoreFoeSpeed="8.0"/>'
+                f'jmIgnoreFoeProb="{ignore:.3f}" jmIgnoreFoeSpeed="8.0"{extra}/>'
             )
+        if tc.hazards is not None:
+            lines.append(walker_type())
         c = self.ego_cfg
         lines.append(
             f'<vType id="ego_t" length="{c.length}" width="{c.width}" minGap="0.5" '
@@ -163,9 +190,17 @@ class Simulation:
         with open(path, "w") as f:
             f.write("\n".join(lines))
 
-    def start(self, town: TownMap, weather: Weather, seed: int, rng: np.random.Generator) -> None:
+    def start(
+        self,
+        town: TownMap,
+        weather: Weather,
+        seed: int,
+        rng: np.random.Generator,
+        hazard_rng: np.random.Generator | None = None,
+    ) -> None:
         """Open SUMO on ``town`` (or load it into the open simulation) with SUMO's ``seed``
-        and driver types drawn from ``rng``, which the traffic spawns draw from too."""
+        and driver types drawn from ``rng``, which the traffic spawns draw from too; the
+        injected misbehaviour (``traffic.hazards``) draws from ``hazard_rng``."""
         global _ACTIVE
         if _ACTIVE is not None and _ACTIVE is not self:
             # libsumo runs one simulation per process: the env that starts last takes it
@@ -187,8 +222,13 @@ class Simulation:
             libsumo.start(["sumo", *args])
             self._running = True
             _ACTIVE = self
-        self.vehicle_type, self._ignoring = {}, {}
+        self.vehicle_type, self._ignoring, self.vehicle_aggressiveness = {}, {}, {}
         self._spawned, self._persons = 0, 0
+        h = self.traffic.hazards
+        self.hazards = None
+        if h is not None:
+            assert hazard_rng is not None, "the stochastic town draws its hazards from a stream"
+            self.hazards = Hazards(h, hazard_rng, weather.friction, TOP_UP_STEPS * DT)
 
     def close(self) -> None:
         global _ACTIVE
@@ -280,6 +320,17 @@ class Simulation:
             self._top_up((ego.x, ego.y))
         return self._around(ego)
 
+    def inject(self, p: Perception) -> None:
+        """Every second, the injected misbehaviour (``hazards.py``) around perception ``p``
+        of this step (the stochastic town with traffic only)."""
+        if self.hazards is not None and self._traffic_on and self._steps % TOP_UP_STEPS == 0:
+            self.hazards.tick(self._steps, p, self.vehicle_aggressiveness)
+
+    @property
+    def steps(self) -> int:
+        """Steps since add_ego (the clock of the injected misbehaviour)."""
+        return self._steps
+
     def _around(self, ego: EgoState) -> tuple[list[Agent], list[Agent]]:
         vehicles: list[Agent] = []
         pedestrians: list[Agent] = []
@@ -357,7 +408,9 @@ class Simulation:
         assert self.map is not None
         rng = self.rng
         for _ in range(20):
-            edges = random_edge_walk(self.map, rng, 300.0, 1500.0)
+            edges = self._walk(rng, far_from)
+            if not edges:
+                continue
             lanes = self.map.edges[edges[0]][2]
             lane = lanes[int(rng.integers(len(lanes)))]
             length = self.map.lanes[lane].length
@@ -381,6 +434,39 @@ class Simulation:
             departSpeed="max",
         )
         self.vehicle_type[vid] = kind
+        self.vehicle_aggressiveness[vid] = self.driver_aggressiveness[kind]
+
+    def _walk(self, rng: np.random.Generator, ego: tuple[float, float]) -> list[str]:
+        """A background vehicle's random walk of 300-1500 m: anywhere, or with
+        ``traffic.spawn_radius`` from an edge whose middle lies that near the ego ([] when
+        that edge leads nowhere long enough)."""
+        assert self.map is not None
+        radius = self.traffic.spawn_radius
+        if radius is None:
+            return random_edge_walk(self.map, rng, 300.0, 1500.0)
+        ids, mids = _edge_starts(self.map.name)
+        near = np.flatnonzero(np.hypot(mids[:, 0] - ego[0], mids[:, 1] - ego[1]) < radius)
+        pool = near if len(near) else np.arange(len(ids))
+        start = ids[int(pool[int(rng.integers(len(pool)))])]
+        try:
+            return random_edge_walk(self.map, rng, 300.0, 1500.0, start=start, tries=5)
+        except RuntimeError:
+            return []
+
+    def _recycle(self, ego: tuple[float, float]) -> None:
+        """Remove the vehicles farther than ``traffic.recycle_radius`` from the ego (the
+        top-up then spawns their replacements near it)."""
+        radius = self.traffic.recycle_radius
+        if radius is None:
+            return
+        for vid in list(self.vehicle_type):
+            try:
+                x, y = libsumo.vehicle.getPosition(vid)
+                if math.hypot(x - ego[0], y - ego[1]) > radius:
+                    libsumo.vehicle.remove(vid)
+                    del self.vehicle_type[vid]
+            except libsumo.TraCIException:
+                del self.vehicle_type[vid]  # it arrived: forget it
 
     def _spawn_pedestrian(self, far_from: tuple[float, float]) -> None:
         assert self.map is not None
@@ -402,7 +488,11 @@ class Simulation:
             return
         pid = f"p{self._persons}"
         self._persons += 1
-        libsumo.person.add(pid, a, pos, depart=-3)
+        h = self.traffic.hazards
+        if h is not None and float(rng.uniform()) < h.reckless_walker_share:
+            libsumo.person.add(pid, a, pos, depart=-3, typeID=RECKLESS_WALKER)
+        else:
+            libsumo.person.add(pid, a, pos, depart=-3)
         for st in stages:
             libsumo.person.appendStage(pid, st)
         libsumo.person.setSpeed(pid, float(rng.uniform(*self.traffic.walk_speed)))
@@ -410,6 +500,7 @@ class Simulation:
     def _top_up(self, ego: tuple[float, float]) -> None:
         """Top the vehicles (ego excluded, waiting insertions included) and the pedestrians
         up to their counts."""
+        self._recycle(ego)
         present = libsumo.vehicle.getIDCount() - 1 + len(libsumo.simulation.getPendingVehicles())
         for _ in range(max(0, self.traffic.vehicles - present)):
             self.spawn_vehicle(ego)
