@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import gymnasium as gym
 import libsumo
 import numpy as np
@@ -157,4 +159,13 @@ def test_the_expert_evaluates_on_the_town_with_the_default_flags(tmp_path) -> No
               "--out", str(out), "--quiet"],
     )  # fmt: skip
     assert result.exit_code == 0, result.output
-    assert len(out.read_text().splitlines()) == 2
+    rows = [json.loads(line, parse_constant=_refuse) for line in out.read_text().splitlines()]
+    assert len(rows) == 2
+    for row in rows:  # who caused the infractions reaches the rows (strict JSON)
+        assert set(row["infractions_by_others"]) == set(row["infractions"])
+        assert row["caused_by_others"] == sum(row["infractions_by_others"].values())
+        assert row["loss_cause"] in ("", "ego", "other")
+
+
+def _refuse(constant: str) -> None:
+    raise ValueError(f"not strict JSON: {constant}")

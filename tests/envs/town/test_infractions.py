@@ -40,6 +40,9 @@ def test_drives_into_a_stopped_car(make_env) -> None:
     assert info["infractions"]["collision_vehicle"] == 1
     assert sum(info["infractions"].values()) == 1
     assert info["crash"] is True
+    assert info["causes"] == ["ego"] and info["loss_cause"] == "ego"
+    assert info["infractions_by_others"] == {k: 0 for k in info["infractions"]}
+    assert info["caused_by_others"] == 0
     assert info["reward_terms"]["terminal"] == -10.0
     # The parked car's rear is at lane position 40 m; the route starts 5 m into the lane and
     # the ego's front bumper is 2.25 m ahead of its centre, so the ego centre stops at ~32.75.
@@ -138,7 +141,8 @@ def test_a_walker_stepping_into_the_standing_ego_is_not_its_collision(make_env) 
 def test_an_ego_standing_still_ends_blocked_when_sumo_teleports_it(make_env) -> None:
     # SUMO teleports a vehicle standing still for --time-to-teleport (60 s) out of the
     # simulation; the episode must end there as blocked, not fail on the vanished ego.
-    env = make_env(town="suburb", weather="WetSunset")
+    # The mild town: in the stochastic one a distracted follower may run into the standing ego.
+    env = make_env(town="suburb", weather="WetSunset", traffic="mild")
     env.reset(seed=2025)
     info = run_until_done(env, lambda: np.zeros(2, np.float32), limit=1200)
     assert info["termination"] == "blocked"
