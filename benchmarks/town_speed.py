@@ -3,6 +3,7 @@
 Usage:
     .venv/bin/python benchmarks/town_speed.py [--steps 3000] [--repeat 3] [--towns grid,spider]
     .venv/bin/python benchmarks/town_speed.py --scores --episodes 10   # expert driving scores
+    .venv/bin/python benchmarks/town_speed.py --traffic mild   # the first release's town
 
 "env" runs the full step (bicycle model, moveToXY, SUMO step, perception, infraction checks,
 reward, 37-number observation) and the autopilot's ``act``, episode resets included; "raw" runs
@@ -10,7 +11,8 @@ reward, 37-number observation) and the autopilot's ``act``, episode resets inclu
 second as the env does). libsumo runs in this thread, so steps per CPU-second of this process
 are steps per second on a core of its own: the per-core figure, unaffected by other processes on
 a shared machine (wall-clock rates are reported beside it). Writes
-``benchmarks/results/town_speed.json`` (the ``--scores`` table goes to ``town_scores.json``).
+``benchmarks/results/town_speed.json`` (the ``--scores`` table goes to ``town_scores.json``;
+with ``--traffic mild``, ``town_speed_mild.json`` / ``town_scores_mild.json``).
 """
 
 from __future__ import annotations
@@ -34,10 +36,10 @@ def _rates(steps: int, wall: float, cpu: float) -> tuple[float, float]:
     return steps / wall, steps / cpu
 
 
-def env_speed(town: str, steps: int, seed: int) -> tuple[float, float, float]:
+def env_speed(town: str, steps: int, seed: int, traffic: str) -> tuple[float, float, float]:
     """(steps per wall-second, steps per CPU-second, mean vehicle count) of env.step +
     expert.act over ``steps`` steps."""
-    env = TownEnv(town=town, weather="ClearNoon")
+    env = TownEnv(town=town, weather="ClearNoon", traffic=traffic)
     try:
         expert = make_expert(env, seed)
         obs, _ = env.reset(seed=seed)
@@ -58,10 +60,10 @@ def env_speed(town: str, steps: int, seed: int) -> tuple[float, float, float]:
         env.close()
 
 
-def raw_speed(town: str, steps: int, seed: int) -> tuple[float, float, float]:
+def raw_speed(town: str, steps: int, seed: int, traffic: str) -> tuple[float, float, float]:
     """(steps per wall-second, steps per CPU-second, mean vehicle count) of bare
     ``simulationStep`` on the env's traffic."""
-    env = TownEnv(town=town, weather="ClearNoon")
+    env = TownEnv(town=town, weather="ClearNoon", traffic=traffic)
     try:
         env.reset(seed=seed)
         ego = (env.ego.state.x, env.ego.state.y)
@@ -82,7 +84,7 @@ def raw_speed(town: str, steps: int, seed: int) -> tuple[float, float, float]:
 
 
 def speed_table(
-    towns: list[str], steps: int, seed: int, repeat: int
+    towns: list[str], steps: int, seed: int, repeat: int, traffic: str
 ) -> list[dict[str, float | str]]:
     rows: list[dict[str, float | str]] = []
     names = ("town", "env /core", "raw /core", "overhead us", "env wall", "raw wall", "vehicles")
@@ -90,15 +92,16 @@ def speed_table(
     for town in towns:
         # Best of ``repeat`` runs each (by CPU rate): the run least disturbed by the machine.
         env_wall, env_cpu, env_veh = max(
-            (env_speed(town, steps, seed) for _ in range(repeat)), key=lambda r: r[1]
+            (env_speed(town, steps, seed, traffic) for _ in range(repeat)), key=lambda r: r[1]
         )
         raw_wall, raw_cpu, raw_veh = max(
-            (raw_speed(town, steps, seed) for _ in range(repeat)), key=lambda r: r[1]
+            (raw_speed(town, steps, seed, traffic) for _ in range(repeat)), key=lambda r: r[1]
         )
         overhead = 1e6 / env_cpu - 1e6 / raw_cpu
         rows.append(
             {
                 "town": town,
+                "traffic": traffic,
                 "env_steps_per_cpu_s": round(env_cpu, 1),
                 "raw_steps_per_cpu_s": round(raw_cpu, 1),
                 "overhead_cpu_us_per_step": round(overhead, 1),
@@ -118,13 +121,13 @@ def speed_table(
 
 
 def score_table(
-    towns: list[str], weathers: list[str], episodes: int, seed: int
+    towns: list[str], weathers: list[str], episodes: int, seed: int, traffic: str
 ) -> list[dict[str, object]]:
     """The autopilot's leaderboard metrics per town and weather (episode i uses seed + i)."""
     rows: list[dict[str, object]] = []
     print(f"{'town':10s} {'weather':15s} {'DS':>12s} {'RC':>6s} {'P':>5s} {'success':>8s}  ends")
     for town in towns:
-        env = TownEnv(town=town)
+        env = TownEnv(town=town, traffic=traffic)
         try:
             expert = make_expert(env, seed)
             for weather in weathers:
@@ -144,6 +147,7 @@ def score_table(
                 row = {
                     "town": town,
                     "weather": weather,
+                    "traffic": traffic,
                     "episodes": episodes,
                     "driving_score": float(ds.mean()),
                     "driving_score_std": float(ds.std()),
@@ -151,6 +155,7 @@ def score_table(
                     "infraction_penalty": float(np.mean([r["infraction_penalty"] for r in infos])),
                     "success_rate": float(np.mean([r["success"] for r in infos])),
                     "normalized_reward": float(np.mean([r["normalized_reward"] for r in infos])),
+                    "caused_by_others": int(sum(r["caused_by_others"] for r in infos)),
                     "terminations": ends,
                 }
                 rows.append(row)
@@ -173,20 +178,21 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scores", action="store_true", help="expert driving scores instead")
     parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--traffic", default="stochastic", help="stochastic or mild")
     args = parser.parse_args()
+    suffix = "" if args.traffic == "stochastic" else f"_{args.traffic}"
     towns = args.towns.split(",")
     RESULTS.mkdir(parents=True, exist_ok=True)
     if args.scores:
-        rows = score_table(
-            [t for t in towns if t in TRAIN_TOWNS], list(TRAIN_WEATHERS), args.episodes, args.seed
-        )
-        rows += score_table(
-            [t for t in towns if t in TEST_TOWNS], list(TEST_WEATHERS), args.episodes, args.seed
-        )
-        (RESULTS / "town_scores.json").write_text(json.dumps(rows, indent=2) + "\n")
+        train = [t for t in towns if t in TRAIN_TOWNS]
+        test = [t for t in towns if t in TEST_TOWNS]
+        rows = score_table(train, list(TRAIN_WEATHERS), args.episodes, args.seed, args.traffic)
+        rows += score_table(test, list(TEST_WEATHERS), args.episodes, args.seed, args.traffic)
+        (RESULTS / f"town_scores{suffix}.json").write_text(json.dumps(rows, indent=2) + "\n")
     else:
-        rows_speed = speed_table(towns, args.steps, args.seed, args.repeat)
-        (RESULTS / "town_speed.json").write_text(json.dumps(rows_speed, indent=2) + "\n")
+        rows_speed = speed_table(towns, args.steps, args.seed, args.repeat, args.traffic)
+        out = RESULTS / f"town_speed{suffix}.json"
+        out.write_text(json.dumps(rows_speed, indent=2) + "\n")
 
 
 if __name__ == "__main__":
