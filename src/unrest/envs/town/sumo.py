@@ -45,6 +45,7 @@ from unrest.envs.town.world import (
     load_map,
     net_path,
     random_edge_walk,
+    walk_near,
 )
 
 _C = libsumo.constants
@@ -71,18 +72,6 @@ def _sidewalks(town: str) -> tuple[Lane, ...]:
     return tuple(
         town_map.lanes[k] for k in sorted(town_map.lanes) if town_map.lanes[k].kind == "sidewalk"
     )
-
-
-@functools.cache
-def _edge_starts(town: str) -> tuple[list[str], np.ndarray]:
-    """The town's edge ids (sorted) and the midpoints of their first lanes, ``[E, 2]`` m."""
-    town_map = load_map(town)
-    ids = sorted(town_map.edges)
-    mids = []
-    for e in ids:
-        shape = town_map.lanes[town_map.edges[e][2][0]].shape
-        mids.append(shape[len(shape) // 2])
-    return ids, np.asarray(mids)
 
 
 def _vehicle(
@@ -444,14 +433,7 @@ class Simulation:
         radius = self.traffic.spawn_radius
         if radius is None:
             return random_edge_walk(self.map, rng, 300.0, 1500.0)
-        ids, mids = _edge_starts(self.map.name)
-        near = np.flatnonzero(np.hypot(mids[:, 0] - ego[0], mids[:, 1] - ego[1]) < radius)
-        pool = near if len(near) else np.arange(len(ids))
-        start = ids[int(pool[int(rng.integers(len(pool)))])]
-        try:
-            return random_edge_walk(self.map, rng, 300.0, 1500.0, start=start, tries=5)
-        except RuntimeError:
-            return []
+        return walk_near(self.map, rng, ego, radius, 300.0, 1500.0)
 
     def _recycle(self, ego: tuple[float, float]) -> None:
         """Remove the vehicles farther than ``traffic.recycle_radius`` from the ego (the

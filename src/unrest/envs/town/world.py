@@ -387,6 +387,39 @@ def random_edge_walk(
     raise RuntimeError(f"no route of {min_length}-{max_length} m in town {town.name}")
 
 
+@functools.cache
+def _edge_middles(town: str) -> tuple[list[str], np.ndarray]:
+    """The town's edge ids (sorted) and the middle points of their first lanes, ``[E, 2]`` m."""
+    town_map = load_map(town)
+    ids = sorted(town_map.edges)
+    middles = []
+    for e in ids:
+        shape = town_map.lanes[town_map.edges[e][2][0]].shape
+        middles.append(shape[len(shape) // 2])
+    return ids, np.asarray(middles)
+
+
+def walk_near(
+    town: TownMap,
+    rng: np.random.Generator,
+    point: tuple[float, float],
+    radius: float,
+    min_length: float,
+    max_length: float,
+) -> list[str]:
+    """A ``random_edge_walk`` from an edge whose middle lies within ``radius`` m of ``point``
+    (any edge when none does); [] when five walks from it fall short of ``min_length``."""
+    ids, middles = _edge_middles(town.name)
+    dist = np.hypot(middles[:, 0] - point[0], middles[:, 1] - point[1])
+    near = np.flatnonzero(dist < radius)
+    pool = near if len(near) else np.arange(len(ids))
+    start = ids[int(pool[int(rng.integers(len(pool)))])]
+    try:
+        return random_edge_walk(town, rng, min_length, max_length, start=start, tries=5)
+    except RuntimeError:
+        return []
+
+
 def plan_route(town: TownMap, rng: np.random.Generator, cfg: RouteConfig) -> Route:
     """A random ego route with the lengths and junction count of ``cfg``."""
     for _ in range(100):
