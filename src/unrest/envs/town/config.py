@@ -86,7 +86,7 @@ class HazardConfig:
     of way. None of it is observed by the ego.
     """
 
-    distraction_prob: float = 0.23  # a follower closing in on the ego looks away (x 2a)
+    distraction_prob: float = 0.18  # a follower closing in on the ego looks away (x 2a)
     distraction_range: float = 30.0  # m behind the ego, in its lane
     distraction_closing: float = 1.0  # m/s faster than the ego, to count as closing in
     distraction_time: tuple[float, float] = (2.0, 4.0)  # s, U(lo, hi), whole seconds
@@ -140,9 +140,9 @@ class TrafficConfig:
 # The env's ``traffic`` argument: which town's traffic (``TownEnv``'s docstring).
 TRAFFIC_MODES: dict[str, TrafficConfig] = {
     # Fewer vehicles, kept near the ego: denser around it than the mild town's 30 spread over
-    # the town (about 6 within 55 m against 1), at the same simulation cost.
+    # the town (about 5 within 55 m against 1), at a lower simulation cost.
     "stochastic": TrafficConfig(
-        vehicles=20, hazards=HazardConfig(), spawn_radius=120.0, recycle_radius=200.0
+        vehicles=16, hazards=HazardConfig(), spawn_radius=100.0, recycle_radius=180.0
     ),
     "mild": TrafficConfig(),
 }

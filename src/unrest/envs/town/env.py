@@ -102,7 +102,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         route_length: (min, max) m of the ego route (default ``RouteConfig``); shorter
             routes need fewer junctions (one per 100 m of the minimum, at most three).
         vehicles, pedestrians: background traffic kept in the town (default: the traffic
-            mode's, ``config.TRAFFIC_MODES``: 30 and 12 in the mild town, 20 vehicles kept
+            mode's, ``config.TRAFFIC_MODES``: 30 and 12 in the mild town, 16 vehicles kept
             near the ego in the stochastic one).
         traffic: "stochastic" (default) or "mild" (``config.TRAFFIC_MODES``; the module
             docstring): the calibrated town whose other agents misbehave (rates per second and
