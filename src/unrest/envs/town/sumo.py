@@ -393,7 +393,8 @@ class Simulation:
 
     def spawn_vehicle(self, far_from: tuple[float, float]) -> None:
         """A background vehicle of the next driver type on a random walk, starting at least
-        ``spawn_clearance`` m from ``far_from`` (none when 20 draws find no such place)."""
+        ``spawn_clearance`` m from ``far_from`` (and at most ``spawn_radius``, if set; none
+        when 20 draws find no such place)."""
         assert self.map is not None
         rng = self.rng
         for _ in range(20):
@@ -404,8 +405,9 @@ class Simulation:
             lane = lanes[int(rng.integers(len(lanes)))]
             length = self.map.lanes[lane].length
             pos = float(rng.uniform(0.0, max(0.0, length - 6.0)))
-            p = self._lane_point(lane, pos)
-            if math.dist(p, far_from) >= self.traffic.spawn_clearance:
+            d = math.dist(self._lane_point(lane, pos), far_from)
+            radius = self.traffic.spawn_radius
+            if d >= self.traffic.spawn_clearance and (radius is None or d <= radius):
                 break
         else:
             return  # no free spot this time; the count is topped up at the next arrival

@@ -387,16 +387,23 @@ def random_edge_walk(
     raise RuntimeError(f"no route of {min_length}-{max_length} m in town {town.name}")
 
 
+MIN_NEAR_EDGES = 8  # a walk near a point starts on one of at least this many nearest edges
+
+
 @functools.cache
-def _edge_middles(town: str) -> tuple[list[str], np.ndarray]:
-    """The town's edge ids (sorted) and the middle points of their first lanes, ``[E, 2]`` m."""
+def _edge_segments(town: str) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+    """The town's edge ids (sorted) and the segments of their first lanes: the edge index of
+    each segment ``[S]``, and its end points ``[S, 2]`` and ``[S, 2]`` (m)."""
     town_map = load_map(town)
     ids = sorted(town_map.edges)
-    middles = []
-    for e in ids:
+    index, starts, ends = [], [], []
+    for k, e in enumerate(ids):
         shape = town_map.lanes[town_map.edges[e][2][0]].shape
-        middles.append(shape[len(shape) // 2])
-    return ids, np.asarray(middles)
+        for p, q in itertools.pairwise(shape):
+            index.append(k)
+            starts.append(p)
+            ends.append(q)
+    return ids, np.asarray(index), np.asarray(starts, dtype=float), np.asarray(ends, dtype=float)
 
 
 def walk_near(
@@ -407,12 +414,17 @@ def walk_near(
     min_length: float,
     max_length: float,
 ) -> list[str]:
-    """A ``random_edge_walk`` from an edge whose middle lies within ``radius`` m of ``point``
-    (any edge when none does); [] when five walks from it fall short of ``min_length``."""
-    ids, middles = _edge_middles(town.name)
-    dist = np.hypot(middles[:, 0] - point[0], middles[:, 1] - point[1])
-    near = np.flatnonzero(dist < radius)
-    pool = near if len(near) else np.arange(len(ids))
+    """A ``random_edge_walk`` from an edge that passes within ``radius`` m of ``point`` (or
+    from one of the ``MIN_NEAR_EDGES`` nearest, where fewer do); [] when five walks from it
+    fall short of ``min_length``."""
+    ids, index, a, b = _edge_segments(town.name)
+    ab = b - a  # [S, 2]
+    t = np.clip(((point - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-9), 0.0, 1.0)
+    seg = np.hypot(*(a + t[:, None] * ab - point).T)  # [S] m from the point
+    dist = np.full(len(ids), np.inf)
+    np.minimum.at(dist, index, seg)  # [E] m, nearest point of each edge's first lane
+    order = np.argsort(dist, kind="stable")
+    pool = order[: max(MIN_NEAR_EDGES, int((dist < radius).sum()))]
     start = ids[int(pool[int(rng.integers(len(pool)))])]
     try:
         return random_edge_walk(town, rng, min_length, max_length, start=start, tries=5)
