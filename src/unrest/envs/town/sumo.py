@@ -393,21 +393,20 @@ class Simulation:
 
     def spawn_vehicle(self, far_from: tuple[float, float]) -> None:
         """A background vehicle of the next driver type on a random walk, starting at least
-        ``spawn_clearance`` m from ``far_from`` (and at most ``spawn_radius``, if set; none
-        when 20 draws find no such place)."""
+        ``spawn_clearance`` m from ``far_from`` (and about at most ``spawn_radius``, if set;
+        none when 20 draws find no such place)."""
         assert self.map is not None
         rng = self.rng
         for _ in range(20):
-            edges = self._walk(rng, far_from)
+            edges, near = self._walk(rng, far_from)
             if not edges:
                 continue
             lanes = self.map.edges[edges[0]][2]
             lane = lanes[int(rng.integers(len(lanes)))]
-            length = self.map.lanes[lane].length
-            pos = float(rng.uniform(0.0, max(0.0, length - 6.0)))
-            d = math.dist(self._lane_point(lane, pos), far_from)
-            radius = self.traffic.spawn_radius
-            if d >= self.traffic.spawn_clearance and (radius is None or d <= radius):
+            end = max(0.0, self.map.lanes[lane].length - 6.0)
+            lo, hi = (0.0, end) if near is None else (min(near[0], end), min(near[1], end))
+            pos = float(rng.uniform(lo, hi))
+            if math.dist(self._lane_point(lane, pos), far_from) >= self.traffic.spawn_clearance:
                 break
         else:
             return  # no free spot this time; the count is topped up at the next arrival
@@ -427,14 +426,16 @@ class Simulation:
         self.vehicle_type[vid] = kind
         self.vehicle_aggressiveness[vid] = self.driver_aggressiveness[kind]
 
-    def _walk(self, rng: np.random.Generator, ego: tuple[float, float]) -> list[str]:
-        """A background vehicle's random walk of 300-1500 m: anywhere, or with
-        ``traffic.spawn_radius`` from an edge whose middle lies that near the ego ([] when
-        that edge leads nowhere long enough)."""
+    def _walk(
+        self, rng: np.random.Generator, ego: tuple[float, float]
+    ) -> tuple[list[str], tuple[float, float] | None]:
+        """A background vehicle's random walk of 300-1500 m, and the span of positions on its
+        first lane to start at (None: all of it): anywhere, or with ``traffic.spawn_radius``
+        from near the ego (``world.walk_near``)."""
         assert self.map is not None
         radius = self.traffic.spawn_radius
         if radius is None:
-            return random_edge_walk(self.map, rng, 300.0, 1500.0)
+            return random_edge_walk(self.map, rng, 300.0, 1500.0), None
         return walk_near(self.map, rng, ego, radius, 300.0, 1500.0)
 
     def _recycle(self, ego: tuple[float, float]) -> None:

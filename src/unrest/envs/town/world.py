@@ -391,19 +391,24 @@ MIN_NEAR_EDGES = 8  # a walk near a point starts on one of at least this many ne
 
 
 @functools.cache
-def _edge_segments(town: str) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray]:
+def _edge_segments(town: str) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The town's edge ids (sorted) and the segments of their first lanes: the edge index of
-    each segment ``[S]``, and its end points ``[S, 2]`` and ``[S, 2]`` (m)."""
+    each segment ``[S]``, its end points ``[S, 2]`` and ``[S, 2]`` and the lane position of
+    its start ``[S]`` (m)."""
     town_map = load_map(town)
     ids = sorted(town_map.edges)
-    index, starts, ends = [], [], []
+    index, starts, ends, offsets = [], [], [], []
     for k, e in enumerate(ids):
         shape = town_map.lanes[town_map.edges[e][2][0]].shape
+        along = 0.0
         for p, q in itertools.pairwise(shape):
             index.append(k)
             starts.append(p)
             ends.append(q)
-    return ids, np.asarray(index), np.asarray(starts, dtype=float), np.asarray(ends, dtype=float)
+            offsets.append(along)
+            along += math.dist(p, q)
+    arrays = (np.asarray(starts, dtype=float), np.asarray(ends, dtype=float), np.asarray(offsets))
+    return ids, np.asarray(index), *arrays
 
 
 def walk_near(
@@ -413,11 +418,12 @@ def walk_near(
     radius: float,
     min_length: float,
     max_length: float,
-) -> list[str]:
+) -> tuple[list[str], tuple[float, float]]:
     """A ``random_edge_walk`` from an edge that passes within ``radius`` m of ``point`` (or
-    from one of the ``MIN_NEAR_EDGES`` nearest, where fewer do); [] when five walks from it
-    fall short of ``min_length``."""
-    ids, index, a, b = _edge_segments(town.name)
+    from one of the ``MIN_NEAR_EDGES`` nearest, where fewer do), and the span of lane
+    positions of its first lane within ``radius`` of ``point`` (about: that of its nearest
+    segment); ([], ...) when five walks from it fall short of ``min_length``."""
+    ids, index, a, b, offsets = _edge_segments(town.name)
     ab = b - a  # [S, 2]
     t = np.clip(((point - a) * ab).sum(1) / np.maximum((ab * ab).sum(1), 1e-9), 0.0, 1.0)
     seg = np.hypot(*(a + t[:, None] * ab - point).T)  # [S] m from the point
@@ -425,11 +431,15 @@ def walk_near(
     np.minimum.at(dist, index, seg)  # [E] m, nearest point of each edge's first lane
     order = np.argsort(dist, kind="stable")
     pool = order[: max(MIN_NEAR_EDGES, int((dist < radius).sum()))]
-    start = ids[int(pool[int(rng.integers(len(pool)))])]
+    k = int(pool[int(rng.integers(len(pool)))])
+    s = int(np.flatnonzero(index == k)[np.argmin(seg[index == k])])  # its nearest segment
+    nearest = float(offsets[s] + t[s] * math.hypot(*ab[s]))  # m, lane position nearest
+    half = math.sqrt(max(radius * radius - float(seg[s]) ** 2, 0.0))
+    span = (max(0.0, nearest - half), nearest + half)
     try:
-        return random_edge_walk(town, rng, min_length, max_length, start=start, tries=5)
+        return random_edge_walk(town, rng, min_length, max_length, start=ids[k], tries=5), span
     except RuntimeError:
-        return []
+        return [], span
 
 
 def plan_route(town: TownMap, rng: np.random.Generator, cfg: RouteConfig) -> Route:
