@@ -16,9 +16,10 @@ benchmarks' evaluation seeds, which start at 0), scenario k's at seed + k * 100,
 2. Variance decomposition of the episode return: ``--routes`` routes (env seeds) per scenario,
    each driven ``--redraws`` times with only one source re-drawn: the other drivers
    (``traffic_seed``), the ego's control noise (``ego_seed``), or the autopilot's behaviour
-   draw and speed noise (its seed). The std of returns within a route for each source (root
-   mean within-route variance) against the std of the routes' returns with every source at its
-   default (across routes).
+   draw and speed noise (its seed). Per source, the std of returns within a route (root mean
+   within-route variance) and its variance as a share of the total variance of the traffic
+   matrix (routes x traffic draws); beside them the std of the routes' mean returns over the
+   traffic draws (between routes).
 
 Writes ``results/town/calibration.json``; ``results/town/README.md`` reports it.
 """
@@ -109,30 +110,32 @@ def driving_scores(env: TownEnv, expert: Any, seed: int, weathers: tuple[str, ..
 def decomposition(
     env: TownEnv, expert: Any, seed: int, weathers: tuple[str, ...], routes: int, redraws: int
 ) -> dict:
-    """Std of returns within a route when one source is re-drawn, against across routes."""
-    within: dict[str, list[float]] = {"traffic": [], "ego_noise": [], "autopilot": []}
-    base: list[float] = []
+    """Std of returns within a route when one source is re-drawn, against between routes."""
+    returns: dict[str, list[list[float]]] = {"traffic": [], "ego_noise": [], "autopilot": []}
     for r in range(routes):
         s, w = seed + r, weathers[r % len(weathers)]
         default = episode(env, expert, s, w, s)["episode_return"]
-        base.append(default)
-        for source in within:
-            returns = [default]
+        for source, rows in returns.items():
+            row = [default]
             for k in range(1, redraws):
                 if source == "traffic":
-                    returns.append(episode(env, expert, s, w, s, traffic_seed=k)["episode_return"])
+                    row.append(episode(env, expert, s, w, s, traffic_seed=k)["episode_return"])
                 elif source == "ego_noise":
-                    returns.append(episode(env, expert, s, w, s, ego_seed=k)["episode_return"])
+                    row.append(episode(env, expert, s, w, s, ego_seed=k)["episode_return"])
                 else:
-                    returns.append(episode(env, expert, s, w, s + 7919 * k)["episode_return"])
-            within[source].append(float(np.var(returns, ddof=1)))
+                    row.append(episode(env, expert, s, w, s + 7919 * k)["episode_return"])
+            rows.append(row)
     out: dict[str, Any] = {"routes": routes, "redraws": redraws}
-    out["std_across_routes"] = float(np.std(base, ddof=1))
-    for source, variances in within.items():
-        out[f"std_within_route_{source}"] = float(math.sqrt(np.mean(variances)))
-    total = out["std_across_routes"] ** 2
-    for source in within:
-        out[f"variance_share_{source}"] = out[f"std_within_route_{source}"] ** 2 / total
+    traffic = np.asarray(returns["traffic"])  # [routes, redraws]
+    # One-way decomposition of the traffic matrix: the routes' means (traffic averaged out)
+    # against the spread of the traffic re-draws around them.
+    out["std_total"] = float(traffic.std(ddof=1))
+    out["std_between_routes"] = float(traffic.mean(1).std(ddof=1))
+    for source, rows in returns.items():
+        within = float(np.mean(np.var(np.asarray(rows), axis=1, ddof=1)))
+        out[f"std_within_route_{source}"] = math.sqrt(within)
+        out[f"variance_share_{source}"] = within / float(traffic.var(ddof=1))
+    out["returns"] = {k: np.round(np.asarray(v), 2).tolist() for k, v in returns.items()}
     return out
 
 

@@ -86,7 +86,7 @@ class HazardConfig:
     of way. None of it is observed by the ego.
     """
 
-    distraction_prob: float = 0.35  # a follower closing in on the ego looks away (x 2a)
+    distraction_prob: float = 0.3  # a follower closing in on the ego looks away (x 2a)
     distraction_range: float = 30.0  # m behind the ego, in its lane
     distraction_closing: float = 1.0  # m/s faster than the ego, to count as closing in
     distraction_time: tuple[float, float] = (2.0, 4.0)  # s, U(lo, hi), whole seconds
