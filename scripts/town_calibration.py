@@ -141,7 +141,7 @@ def decomposition(
 
 def main() -> None:
     parser = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
         "--episodes", type=int, default=60, help="episodes per scenario for the driving score"
@@ -153,7 +153,10 @@ def main() -> None:
         "--redraws", type=int, default=5, help="drives per route and re-drawn source (>= 2)"
     )
     parser.add_argument(
-        "--seed", type=int, default=1_000_000, help="first seed (>= 1,000,000: calibration only)"
+        "--seed",
+        type=int,
+        default=1_000_000,
+        help="first seed; scenario k adds k * 100,000 (keep >= 1,000,000: calibration only)",
     )
     parser.add_argument(
         "--traffic", default="stochastic", help='the env\'s traffic argument ("mild" compares)'

@@ -99,8 +99,8 @@ class HazardConfig:
     violation_time_window: float = 1.5  # s, |foe's - ego's time to the junction| at most
     violation_waiting_range: float = 15.0  # m from the centre: a standing foe waits at the line
     violation_time: float = 8.0  # s that a violator ignores right of way and red lights
-    red_runner_share: float = 0.3  # share of driver types that run the first s of a red
-    red_runner_time: tuple[float, float] = (1.0, 4.0)  # s of red still driven through
+    red_runner_share: float = 0.3  # share of driver types that run early reds (SUMO's)
+    red_runner_time: tuple[float, float] = (1.0, 4.0)  # s, U(lo, hi): red still driven through
     reckless_walker_share: float = 0.3  # share of walkers crossing in front of priority cars
     blame_memory: float = 2.0  # s after a misbehaviour ends that its driver is still to blame
 
@@ -133,7 +133,7 @@ class TrafficConfig:
     hazards: HazardConfig | None = None  # None: the "mild" town without injected misbehaviour
     # The stochastic town keeps its traffic around the ego, as CARLA's background activity
     # does (None: anywhere in the town, the mild town).
-    spawn_radius: float | None = None  # m, vehicles start on an edge whose middle is this near
+    spawn_radius: float | None = None  # m, vehicles start about at most this far from the ego
     recycle_radius: float | None = None  # m, vehicles farther from the ego are replaced
 
 
