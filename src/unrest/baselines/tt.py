@@ -435,9 +435,9 @@ def load_tt_policy(
     device: torch.device, **overrides: Any,
 ) -> TtPolicy:  # fmt: skip
     """The fitted TT in ``directory`` as a ``BatchPolicy``; ``overrides``: ``beam``,
-    ``horizon``, ``expand`` and ``context_transitions`` (defaults: the run's config). ``deterministic``, which every
-    evaluation may pass, is accepted and has no effect: the action is always the best plan's
-    first, the plans drawn from each episode's seed."""
+    ``horizon``, ``expand`` and ``context_transitions`` (defaults: the run's config).
+    ``deterministic``, which every evaluation may pass, is accepted and has no effect: the
+    action is always the best plan's first, the plans drawn from each episode's seed."""
     overrides.pop("deterministic", None)
     known = {"beam", "horizon", "expand", "context_transitions"}
     unknown = set(overrides) - known

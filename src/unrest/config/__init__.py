@@ -152,8 +152,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         # vehicle's appearance (its value token does not yet rank actions): return 0.59 / -0.57
         # with a 7% / 23% crash rate on data seeds 0 / 1, against 0.78 / 0.70 and none from the
         # observation alone (results/sanity/README.md).
-        "tt": {"train": _TINY_TRAIN, "gpt": _TINY_GPT, "n_bins": 32, "context": 6,
-               "context_transitions": 0},  # fmt: skip
+        "tt": {
+            "train": _TINY_TRAIN,
+            "gpt": _TINY_GPT,
+            "n_bins": 32,
+            "context": 6,
+            "context_transitions": 0,
+        },
     },
     "small": {
         "returns": {"gpt": _SMALL_GPT, "train": _SMALL_TRAIN},
