@@ -9,6 +9,7 @@ import libsumo  # a declared dependency (the `town` extra): a missing install mu
 import numpy as np
 import pytest
 
+from unrest.envs.town import make_expert
 from unrest.envs.town.config import RouteConfig
 from unrest.envs.town.env import TownEnv
 from unrest.envs.town.world import Route, load_map, route_from_edges
@@ -73,3 +74,20 @@ def make_env() -> Iterator:
     yield factory
     for env in envs:
         env.close()
+
+
+def expert_rollout(
+    env: TownEnv, seed: int, steps: int, **options: int
+) -> tuple[np.ndarray, list[float]]:
+    """The autopilot of ``seed`` driving ``env`` (reset with ``seed`` and ``options``) for up to
+    ``steps`` steps: the observations [T + 1, 37] and the rewards."""
+    obs, _ = env.reset(seed=seed, options=options or None)
+    expert = make_expert(env, seed)
+    observations, rewards = [obs], []
+    for _ in range(steps):
+        obs, r, terminated, truncated, _ = env.step(expert.act(obs))
+        observations.append(obs)
+        rewards.append(r)
+        if terminated or truncated:
+            break
+    return np.stack(observations), rewards

@@ -11,6 +11,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import unrest.envs
+from tests.envs.town.conftest import expert_rollout
 from unrest.envs.town import make_expert
 from unrest.envs.town.config import OBS_DIM, OBS_NAMES, TOWNS, WEATHERS
 from unrest.envs.town.env import TownEnv
@@ -57,31 +58,17 @@ def test_unknown_names_are_refused() -> None:
     assert len(TOWNS) >= 5 and len(WEATHERS) == 6 and len(OBS_NAMES) == 37
 
 
-def _rollout(env: TownEnv, seed: int, steps: int) -> tuple[np.ndarray, list[float]]:
-    obs, _ = env.reset(seed=seed)
-    expert = make_expert(env, seed)
-    expert.reset(seed)
-    observations, rewards = [obs], []
-    for _ in range(steps):
-        obs, r, terminated, truncated, _ = env.step(expert.act(obs))
-        observations.append(obs)
-        rewards.append(r)
-        if terminated or truncated:
-            break
-    return np.stack(observations), rewards
-
-
 def test_same_seed_same_episode(make_env) -> None:
     env = make_env(town="spider", weather="HardRainNoon", route_length=SHORT)
-    a_obs, a_rew = _rollout(env, 7, 300)
-    b_obs, b_rew = _rollout(env, 7, 300)
+    a_obs, a_rew = expert_rollout(env, 7, 300)
+    b_obs, b_rew = expert_rollout(env, 7, 300)
     np.testing.assert_array_equal(a_obs, b_obs)
     assert a_rew == b_rew
-    c_obs, _ = _rollout(env, 8, 50)
+    c_obs, _ = expert_rollout(env, 8, 50)
     assert not np.array_equal(a_obs[: len(c_obs)], c_obs)
     env.close()
     fresh = make_env(town="spider", weather="HardRainNoon", route_length=SHORT)
-    d_obs, d_rew = _rollout(fresh, 7, 300)
+    d_obs, d_rew = expert_rollout(fresh, 7, 300)
     np.testing.assert_array_equal(a_obs, d_obs)
     assert a_rew == d_rew
 

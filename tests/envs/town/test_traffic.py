@@ -9,8 +9,13 @@ import libsumo
 import numpy as np
 import pytest
 
-from tests.envs.town.conftest import pursuit, route_of, run_until_done, straight_route
-from unrest.envs.town import make_expert
+from tests.envs.town.conftest import (
+    expert_rollout,
+    pursuit,
+    route_of,
+    run_until_done,
+    straight_route,
+)
 from unrest.envs.town.env import TownEnv
 
 # Recorded from main before the stochastic town existed (commit 253f678): 400 autopilot steps,
@@ -33,23 +38,10 @@ MILD_REFERENCE = [
 ]
 
 
-def _drive(env: TownEnv, seed: int, steps: int, **options: int) -> tuple[np.ndarray, list[float]]:
-    obs, _ = env.reset(seed=seed, options=options or None)
-    expert = make_expert(env, seed)
-    observations, rewards = [obs], []
-    for _ in range(steps):
-        obs, r, terminated, truncated, _ = env.step(expert.act(obs))
-        observations.append(obs)
-        rewards.append(r)
-        if terminated or truncated:
-            break
-    return np.stack(observations), rewards
-
-
 @pytest.mark.parametrize(("town", "weather", "seed", "ret", "digest"), MILD_REFERENCE)
 def test_mild_reproduces_the_released_town(make_env, town, weather, seed, ret, digest) -> None:
     env = make_env(town=town, weather=weather, traffic="mild")
-    observations, rewards = _drive(env, seed, 400)
+    observations, rewards = expert_rollout(env, seed, 400)
     assert len(rewards) == 400
     assert sum(rewards) == ret
     assert hashlib.sha256(observations.tobytes()).hexdigest() == digest
@@ -92,8 +84,8 @@ def test_traffic_seed_redraws_the_traffic_only(make_env) -> None:
 
 def test_a_seeded_stochastic_episode_is_reproduced(make_env) -> None:
     env = make_env(town="suburb", weather="SoftRainSunset", route_length=(200.0, 300.0))
-    a_obs, a_rew = _drive(env, 1_000_011, 300, traffic_seed=2)
-    b_obs, b_rew = _drive(env, 1_000_011, 300, traffic_seed=2)
+    a_obs, a_rew = expert_rollout(env, 1_000_011, 300, traffic_seed=2)
+    b_obs, b_rew = expert_rollout(env, 1_000_011, 300, traffic_seed=2)
     np.testing.assert_array_equal(a_obs, b_obs)
     assert a_rew == b_rew
     assert env.sim.hazards is not None
