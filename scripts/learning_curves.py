@@ -154,9 +154,7 @@ def main() -> None:
     def add(suite: Suite, label: tuple[str, str, int, int], recipe: PolicyRecipe) -> None:
         name = "/".join(map(str, label))
         eval_seed = EVAL_SEED + 1000 * label[3]
-        made = evaluation_files(
-            suite, name, recipe, eval_seed, args.out / "eval", {}, args.eval_episodes
-        )
+        made = evaluation_files(suite, name, recipe, eval_seed, args.out, {}, args.eval_episodes)
         files.extend(made)
         labels.extend((*label, w) for w in range(len(made)))
 
