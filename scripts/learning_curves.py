@@ -39,6 +39,7 @@ from unrest.evaluation.statistics import interval, score_matrix
 from unrest.pipeline.benchmark import (
     SCENARIOS,
     TOWN_ENV,
+    TOWN_SETTINGS,
     Suite,
     evaluation_files,
     reuse_stages,
@@ -88,7 +89,7 @@ def dataset(args: argparse.Namespace, workers: int) -> Any:
 
 def settings(args: argparse.Namespace, method: str, steps: int) -> list[str]:
     """The ``--set`` assignments of ``method``'s run at ``steps``."""
-    sets = [f"{m}.train.steps={steps}" for m in CURVE_MODELS[method]]
+    sets = [*TOWN_SETTINGS, *(f"{m}.train.steps={steps}" for m in CURVE_MODELS[method])]
     if method == "unrest":
         sets += [f"{m}.train.steps={args.unrest_base_steps}" for m in UNREST_BASE_MODELS]
     return sets

@@ -139,11 +139,21 @@ ENTRIES = (
 # The UNREST entry's own point on each sensitivity curve (the suites' settings).
 BASE_SWEEP = {"H": 100.0, "eps quantile": 0.95}
 
+# Every decision model of the town suites acts on the current observation alone: policy
+# context 1 (DT, BC, UNREST's policy, ESPER's and ACT's) and TT planning from no past
+# transition. It is the fix of the copycat problem of imitation from observation histories
+# (Wen et al. 2020, https://arxiv.org/abs/2010.14876), the "inertia" of driving imitation
+# (Codevilla et al. 2019, https://arxiv.org/abs/1904.08980): the past actions in the window
+# predict the next one, so a policy that stands keeps standing. BC at tiny, 2,000 steps, on
+# the stochastic town's data (dev seeds 7,000,000+, results/curves/README.md): 9 of 10
+# episodes ended blocked with 5 past steps in its context, none from the observation alone.
+# The return models keep their windows (they estimate, they do not act). Ours.
+TOWN_SETTINGS = ("policy.context=1", "tt.context_transitions=0")
 # The town runs at 10 Hz for minutes: the paper's c = 20 and H = 100 apply as they are.
 SUITES = {
     "smoke": Suite(
         name="smoke", collect_episodes=24, eval_episodes=2, side_eval_episodes=2, preset="tiny",
-        settings=(*(f"{m}.train.steps=150" for m in TRAINED_MODELS),
+        settings=(*TOWN_SETTINGS, *(f"{m}.train.steps=150" for m in TRAINED_MODELS),
                   "segmentation.eps_quantile=0.95", "predictor.network_steps=100",
                   # SPLT plans 4 plans 1 step ahead, not 32 x 3, on the towns' long episodes
                   "splt.horizon=1", "splt.world_bits=1", "splt.policy_bits=1",
@@ -156,7 +166,7 @@ SUITES = {
         # Issue 11: >= 30 episodes per scenario and seed for Table 1, >= 10 for the rest.
         name="paper", collect_episodes=400, eval_episodes=30, side_eval_episodes=10,
         preset="paper",
-        settings=(*(f"{m}.train.max_steps=20000" for m in TRAINED_MODELS),
+        settings=(*TOWN_SETTINGS, *(f"{m}.train.max_steps=20000" for m in TRAINED_MODELS),
                   "policy.train.max_steps=40000", "segmentation.eps_quantile=0.95"),
         env_kwargs=(), scenarios=SCENARIOS, entries=ENTRIES,
     ),
