@@ -1,4 +1,6 @@
-"""The part of the baselines' contract every method's tests share: exact resumption."""
+"""The baselines' contract, shared by every method's tests: one update moves every trainable
+parameter, training resumes exactly, and each method's config documents and round-trips every
+field (``test_contract.py`` runs that part for all of them)."""
 
 from __future__ import annotations
 
@@ -9,6 +11,22 @@ import torch
 
 from unrest.config import TrainConfig
 from unrest.engine.trainer import LossFn, train
+
+
+def unchanged_after_one_update(
+    tmp_path: Path,
+    module: torch.nn.Module,
+    loss_fn: LossFn,
+    config: TrainConfig,
+    n_samples: int,
+    name: str,
+) -> list[str]:
+    """The trainable parameters of ``module`` that one optimiser step (seed 0) left as they
+    were: a parameter no loss reaches, or one the optimiser is not given."""
+    before = {k: v.detach().clone() for k, v in module.named_parameters() if v.requires_grad}
+    train(module, loss_fn, config, n_samples=n_samples, work_dir=tmp_path, name=name, seed=0,
+          progress=False)  # fmt: skip
+    return [k for k, v in module.named_parameters() if k in before and torch.equal(v, before[k])]
 
 
 def straight_and_resumed(

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.baselines.contract import straight_and_resumed
+from tests.baselines.contract import straight_and_resumed, unchanged_after_one_update
 from tests.baselines.test_baselines import CPU, SMALL, dataset_of
 from unrest.baselines.act import (
     AdvantageTarget,
@@ -26,13 +26,10 @@ from unrest.baselines.act import (
 from unrest.config import (
     ActConfig,
     TrainConfig,
-    field_help,
-    from_dict,
     resolve_fit_config,
-    to_dict,
 )
 from unrest.data.windows import pack
-from unrest.engine.trainer import LossFn, train
+from unrest.engine.trainer import LossFn
 from unrest.evaluation.evaluate import evaluate, load_policy, run_policy
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
@@ -53,15 +50,12 @@ def test_every_parameter_of_both_stages_moves_after_one_update(tmp_path: Path, k
     labels = advantages(critic, sampler)
     second = command_loss(command, sampler, labels, config)
     for name, module, loss_fn in (("c", critic, critic_loss), ("a", command, second)):
-        before = {k: v.detach().clone() for k, v in module.named_parameters() if v.requires_grad}
-        train(module, loss_fn, config.train, n_samples=packed.n_steps, work_dir=tmp_path,
-              name=name, seed=0, progress=False)  # fmt: skip
-        still = [
-            k for k, v in module.named_parameters() if k in before and torch.equal(v, before[k])
-        ]
+        still = unchanged_after_one_update(
+            tmp_path, module, loss_fn, config.train, packed.n_steps, name
+        )
         assert not still, f"{kind}: unchanged after one update: {still}"
         # Only the Polyak targets are outside the optimiser.
-        frozen = [k for k, _ in module.named_parameters() if k not in before]
+        frozen = [k for k, v in module.named_parameters() if not v.requires_grad]
         assert all(k.startswith("target_") for k in frozen)
 
 
@@ -164,8 +158,5 @@ def test_act_returns_at_least_dt(task: str, tmp_path: Path) -> None:
     assert act >= dt, (act, dt)
 
 
-def test_config_has_help_and_round_trips() -> None:
-    helps = field_help(ActConfig)
-    assert all(h.split(" (default")[0].strip() for h in helps.values())
-    assert from_dict(ActConfig, to_dict(ActConfig())) == ActConfig()
+def test_defaults_are_the_codes() -> None:
     assert (ActConfig().expectile, ActConfig().command_expectile) == (0.5, 0.98)

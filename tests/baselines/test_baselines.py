@@ -24,6 +24,7 @@ import pytest
 import torch
 
 import unrest.envs
+from tests.baselines.contract import unchanged_after_one_update
 from unrest.baselines import (
     BASELINE_CONFIGS,
     CQLConfig,
@@ -35,7 +36,7 @@ from unrest.baselines import (
 )
 from unrest.baselines.cql import conservative_penalty_discrete
 from unrest.baselines.iql import expectile_loss
-from unrest.config import TrainConfig, field_help, from_dict, to_dict
+from unrest.config import TrainConfig
 from unrest.data.episode import ActionSpec, Episode, EpisodeDataset
 from unrest.data.windows import pack
 from unrest.engine.inference import inference
@@ -150,14 +151,11 @@ def test_every_parameter_moves_after_one_update(tmp_path: Path, method: str, kin
     dataset = dataset_of(kind)
     config = small_config(method, train={"steps": 1, "batch_size": 64})
     module, loss_fn, _ = build_baseline(method, dataset, pack(dataset), config, CPU)
-    before = {k: v.detach().clone() for k, v in module.named_parameters() if v.requires_grad}
-    assert before, "no trainable parameters"
-    train(module, loss_fn, config.train, n_samples=120, work_dir=tmp_path, name="m", seed=0,
-          progress=False)  # fmt: skip
-    still = [k for k, v in module.named_parameters() if k in before and torch.equal(v, before[k])]
+    assert any(v.requires_grad for v in module.parameters()), "no trainable parameters"
+    still = unchanged_after_one_update(tmp_path, module, loss_fn, config.train, 120, "m")
     assert not still, f"{method}/{kind}: unchanged after one update: {still}"
     # Target networks are not trainable (the optimiser never holds them) and only they.
-    assert all(k.startswith("target_") for k, v in module.named_parameters() if k not in before)
+    assert all(k.startswith("target_") for k, v in module.named_parameters() if not v.requires_grad)
     if method != "marwil":
         assert any(k.startswith("target_") for k, _ in module.named_parameters())
 
@@ -249,13 +247,7 @@ def test_unknown_method_and_wrong_config_are_refused(tmp_path: Path) -> None:
         build_baseline("cql", dataset, pack(dataset), IQLConfig(), CPU)
 
 
-def test_configs_have_help_and_round_trip() -> None:
-    for method, cls in BASELINE_CONFIGS.items():
-        helps = field_help(cls)
-        assert "train.lr" in helps and "hidden" in helps, method
-        assert all(h.split(" (default")[0].strip() for h in helps.values()), method
-        config = cls()
-        assert from_dict(cls, to_dict(config)) == config
+def test_defaults_are_the_papers() -> None:
     assert MarwilConfig().beta == 1.0 and MarwilConfig().vf_coeff == 1.0
     iql = IQLConfig()
     assert (iql.expectile, iql.temperature, iql.discount, iql.tau) == (0.7, 3.0, 0.99, 0.005)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.baselines.contract import assert_resume_is_bit_identical
+from tests.baselines.contract import assert_resume_is_bit_identical, unchanged_after_one_update
 from tests.baselines.test_baselines import CPU, SMALL, dataset_of
 from tests.baselines.test_esper import two_step
 from tests.pipeline.test_stochastic_tasks import dt_expected_return
@@ -18,13 +18,10 @@ from unrest.baselines.doc import NAME, DocPolicy, build_doc, fit_doc, load_doc
 from unrest.config import (
     DocConfig,
     TrainConfig,
-    field_help,
-    from_dict,
     resolve_fit_config,
-    to_dict,
 )
 from unrest.data.windows import pack
-from unrest.engine.trainer import LossFn, train
+from unrest.engine.trainer import LossFn
 from unrest.evaluation.evaluate import evaluate, load_policy, run_policy
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit, training_plan
@@ -41,10 +38,7 @@ def small(steps: int, batch_size: int = 16) -> DocConfig:
 def test_every_parameter_moves_after_one_update(tmp_path: Path, kind: str) -> None:
     dataset = two_step(kind)
     model, _, loss_fn = build_doc(dataset, pack(dataset), small(steps=1), CPU)
-    before = {k: v.detach().clone() for k, v in model.named_parameters()}
-    train(model, loss_fn, small(steps=1).train, n_samples=len(dataset), work_dir=tmp_path,
-          name="doc", seed=0, progress=False)  # fmt: skip
-    still = [k for k, v in model.named_parameters() if torch.equal(v, before[k])]
+    still = unchanged_after_one_update(tmp_path, model, loss_fn, small(1).train, len(dataset), NAME)
     assert not still, f"{kind}: unchanged after one update: {still}"
 
 
@@ -116,10 +110,7 @@ def test_a_fitted_run_evaluates_through_load_policy(tmp_path: Path) -> None:
     assert summary["episodes"] == 4 and len((tmp_path / "eval.jsonl").read_text().splitlines()) == 4
 
 
-def test_config_has_help_and_round_trips() -> None:
-    helps = field_help(DocConfig)
-    assert all(h.split(" (default")[0].strip() for h in helps.values())
-    assert from_dict(DocConfig, to_dict(DocConfig())) == DocConfig()
+def test_defaults_are_the_codes() -> None:
     assert (DocConfig().energy_weight, DocConfig().n_samples) == (1.0, 100)
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.baselines.contract import assert_resume_is_bit_identical
+from tests.baselines.contract import assert_resume_is_bit_identical, unchanged_after_one_update
 from tests.baselines.test_baselines import CPU, SMALL, dataset_of
 from unrest.baselines.esper import (
     EpisodeSampler,
@@ -24,14 +24,11 @@ from unrest.baselines.esper import (
 from unrest.config import (
     EsperConfig,
     TrainConfig,
-    field_help,
-    from_dict,
     resolve_fit_config,
-    to_dict,
 )
 from unrest.data.episode import Episode, EpisodeDataset
 from unrest.data.windows import pack
-from unrest.engine.trainer import LossFn, train
+from unrest.engine.trainer import LossFn
 from unrest.evaluation.evaluate import load_policy
 from unrest.pipeline.fit import fit
 
@@ -68,10 +65,9 @@ def test_every_parameter_of_both_stages_moves_after_one_update(tmp_path: Path, k
     clusters, head, sampler, cluster_loss = build_esper(dataset, packed, config, CPU)
     head_loss = return_loss(head, sampler, assign_all(clusters, sampler, packed.n_steps), 16)
     for name, module, loss_fn in (("c", clusters, cluster_loss), ("r", head, head_loss)):
-        before = {k: v.detach().clone() for k, v in module.named_parameters()}
-        train(module, loss_fn, config.train, n_samples=packed.n_steps, work_dir=tmp_path,
-              name=name, seed=0, progress=False)  # fmt: skip
-        still = [k for k, v in module.named_parameters() if torch.equal(v, before[k])]
+        still = unchanged_after_one_update(
+            tmp_path, module, loss_fn, config.train, packed.n_steps, name
+        )
         assert not still, f"{kind}: unchanged after one update: {still}"
 
 
@@ -126,10 +122,7 @@ def test_long_episodes_are_read_in_segments() -> None:
     assert cut.n_episodes == packed.n_steps and set(cut.lengths) == {1}
 
 
-def test_config_has_help_and_round_trips() -> None:
-    helps = field_help(EsperConfig)
-    assert all(h.split(" (default")[0].strip() for h in helps.values())
-    assert from_dict(EsperConfig, to_dict(EsperConfig())) == EsperConfig()
+def test_defaults_are_the_codes() -> None:
     assert (EsperConfig().action_weight, EsperConfig().adversary_weight) == (1.0, 1.0)
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.baselines.contract import assert_resume_is_bit_identical
+from tests.baselines.contract import assert_resume_is_bit_identical, unchanged_after_one_update
 from tests.baselines.test_baselines import CPU, dataset_of
 from tests.baselines.test_esper import two_step
 from unrest.baselines.splt import Splt, SpltSpec, build_splt, fit_splt, load_splt
@@ -21,10 +21,7 @@ from unrest.config import (
     GPTConfig,
     SpltConfig,
     TrainConfig,
-    field_help,
-    from_dict,
     resolve_fit_config,
-    to_dict,
 )
 from unrest.data.windows import pack
 from unrest.engine.trainer import LossFn, train
@@ -45,10 +42,7 @@ def test_every_parameter_moves_after_one_update(tmp_path: Path, kind: str) -> No
     dataset = two_step(kind)
     config = small(steps=1)
     model, loss_fn, _ = build_splt(dataset, pack(dataset), config, CPU)
-    before = {k: v.detach().clone() for k, v in model.named_parameters()}
-    train(model, loss_fn, config.train, n_samples=len(dataset), work_dir=tmp_path, name="s",
-          seed=0, progress=False)  # fmt: skip
-    still = [k for k, v in model.named_parameters() if torch.equal(v, before[k])]
+    still = unchanged_after_one_update(tmp_path, model, loss_fn, config.train, len(dataset), "s")
     assert not still, f"{kind}: unchanged after one update: {still}"
 
 
@@ -171,10 +165,7 @@ def test_the_planner_maximises_the_worst_world(aggregate: str, gambles: bool) ->
         np.testing.assert_allclose(planner.info["plan_score"], score, rtol=1e-5)
 
 
-def test_config_has_help_round_trips_and_refuses_a_long_context() -> None:
-    helps = field_help(SpltConfig)
-    assert all(h.split(" (default")[0].strip() for h in helps.values())
-    assert from_dict(SpltConfig, to_dict(SpltConfig())) == SpltConfig()
+def test_config_refuses_a_long_context_and_an_unknown_aggregate() -> None:
     with pytest.raises(ConfigError, match="context"):
         resolve_fit_config("tiny", assignments=["method=splt", "splt.context=11"])
     with pytest.raises(ConfigError):

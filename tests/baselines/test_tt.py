@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.baselines.contract import assert_resume_is_bit_identical
+from tests.baselines.contract import assert_resume_is_bit_identical, unchanged_after_one_update
 from tests.baselines.test_act import tiny_return
 from tests.baselines.test_baselines import CPU, dataset_of
 from unrest.baselines.tt import (
@@ -31,13 +31,10 @@ from unrest.config import (
     GPTConfig,
     TrainConfig,
     TtConfig,
-    field_help,
-    from_dict,
     resolve_fit_config,
-    to_dict,
 )
 from unrest.data.windows import pack
-from unrest.engine.trainer import LossFn, train
+from unrest.engine.trainer import LossFn
 from unrest.evaluation.evaluate import evaluate, load_policy, run_policy
 from unrest.pipeline.fit import fit, training_plan
 
@@ -72,10 +69,7 @@ def test_discretiser_round_trips_within_a_bin_and_matches_a_slow_loop(kind: str)
 def test_every_parameter_moves_after_one_update(tmp_path: Path, kind: str) -> None:
     dataset = dataset_of(kind)
     model, _, loss_fn = build_tt(dataset, pack(dataset), small(steps=1), CPU)
-    before = {k: v.detach().clone() for k, v in model.named_parameters()}
-    train(model, loss_fn, small(steps=1).train, n_samples=len(dataset), work_dir=tmp_path,
-          name=NAME, seed=0, progress=False)  # fmt: skip
-    still = [k for k, v in model.named_parameters() if torch.equal(v, before[k])]
+    still = unchanged_after_one_update(tmp_path, model, loss_fn, small(1).train, len(dataset), NAME)
     assert not still, f"{kind}: unchanged after one update: {still}"
 
 
@@ -210,10 +204,7 @@ def test_inference_seconds_per_step_at_the_default_beam_and_horizon(tmp_path: Pa
     print(f"TT: {(time.perf_counter() - start) / 5:.3f} s per env step (beam 8, horizon 3)")
 
 
-def test_config_has_help_and_round_trips() -> None:
-    helps = field_help(TtConfig)
-    assert all(h.split(" (default")[0].strip() for h in helps.values())
-    assert from_dict(TtConfig, to_dict(TtConfig())) == TtConfig()
+def test_defaults_are_the_codes() -> None:
     assert (TtConfig().n_bins, TtConfig().action_weight, TtConfig().beam) == (100, 5.0, 8)
     assert TtConfig().context_transitions == 5  # the code's; the tiny preset plans from 0
 

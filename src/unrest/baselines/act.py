@@ -64,13 +64,14 @@ from unrest.baselines.common import (
     frozen_copy,
     mlp,
     polyak_,
+    read_fitted,
     transitions,
 )
 from unrest.baselines.iql import QNet, expectile_loss
-from unrest.config import ActConfig, from_dict, to_dict
+from unrest.config import ActConfig, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset
 from unrest.data.windows import PackedDataset
-from unrest.engine.checkpoint import load_model_document, load_weights, save_model
+from unrest.engine.checkpoint import load_weights, save_model
 from unrest.engine.inference import inference
 from unrest.engine.trainer import LossFn, TrainResult, clear_checkpoints, train
 
@@ -233,11 +234,9 @@ def fit_act(
 
 def load_act(directory: Path, device: torch.device) -> tuple[ActCritic, AdvantageCommand]:
     """Stages 1 and 2 as ``fit_act`` saved them in ``directory``."""
-    doc = load_model_document(directory, "critic")
-    config = from_dict(ActConfig, doc["extra"]["config"])
-    obs_dim, spec = int(doc["spec"]["obs_dim"]), ActionSpec.from_json(doc["spec"]["action_spec"])
-    critic = ActCritic(obs_dim, spec, config).to(device)
-    command = AdvantageCommand(obs_dim, config).to(device)
+    f = read_fitted(directory, "critic", ActConfig)
+    critic = ActCritic(f.obs_dim, f.action_spec, f.config).to(device)
+    command = AdvantageCommand(f.obs_dim, f.config).to(device)
     load_weights(directory, "critic", critic, device)
     load_weights(directory, "command", command, device)
     return critic, command

@@ -10,15 +10,44 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from unrest.config import from_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset, unscale_actions
+from unrest.engine.checkpoint import load_model_document
 from unrest.engine.inference import inference
+
+C = TypeVar("C")
+
+
+@dataclass(frozen=True)
+class FittedDocument(Generic[C]):
+    """A saved model's JSON document and what its modules are rebuilt from: the method's
+    config, the observation width and the action spec."""
+
+    doc: dict[str, Any]
+    config: C
+    obs_dim: int
+    action_spec: ActionSpec
+
+
+def read_fitted(directory: Path, name: str, config_cls: type[C]) -> FittedDocument[C]:
+    """The document of model ``name`` in ``directory`` (checked as ``load_model_document``
+    checks it), with the config saved under ``extra.config``."""
+    doc = load_model_document(directory, name)
+    return FittedDocument(
+        doc,
+        from_dict(config_cls, doc["extra"]["config"]),
+        int(doc["spec"]["obs_dim"]),
+        ActionSpec.from_json(doc["spec"]["action_spec"]),
+    )
 
 
 def mlp(in_dim: int, out_dim: int, hidden: Sequence[int]) -> nn.Sequential:

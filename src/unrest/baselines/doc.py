@@ -75,7 +75,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from unrest.baselines.common import detached_params, mlp
+from unrest.baselines.common import detached_params, mlp, read_fitted
 from unrest.baselines.esper import (
     EpisodeBatch,
     EpisodeSampler,
@@ -83,12 +83,11 @@ from unrest.baselines.esper import (
     encode_backward,
     masked_mean,
 )
-from unrest.config import DocConfig, from_dict, to_dict
+from unrest.config import DocConfig, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset, unscale_actions
 from unrest.engine.checkpoint import (
     CheckpointError,
-    load_model_document,
     load_weights,
     save_model,
 )
@@ -279,12 +278,10 @@ def fit_doc(
 
 def load_doc(directory: Path, device: torch.device) -> tuple[DocModel, dict[str, Any]]:
     """The model ``fit_doc`` saved in ``directory`` and its JSON document."""
-    doc = load_model_document(directory, NAME)
-    config = from_dict(DocConfig, doc["extra"]["config"])
-    obs_dim, spec = int(doc["spec"]["obs_dim"]), ActionSpec.from_json(doc["spec"]["action_spec"])
-    model = DocModel(obs_dim, spec, config).to(device)
+    f = read_fitted(directory, NAME, DocConfig)
+    model = DocModel(f.obs_dim, f.action_spec, f.config).to(device)
     load_weights(directory, NAME, model, device)
-    return model, doc
+    return model, f.doc
 
 
 # ---------------------------------------------------------------------------------------------

@@ -59,10 +59,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from unrest.config import TtConfig, from_dict, to_dict
+from unrest.baselines.common import read_fitted
+from unrest.config import TtConfig, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset, unscale_actions
-from unrest.engine.checkpoint import CheckpointError, load_model_document, load_weights, save_model
+from unrest.engine.checkpoint import CheckpointError, load_weights, save_model
 from unrest.engine.inference import inference
 from unrest.engine.trainer import LossFn, clear_checkpoints, train
 from unrest.models.gpt import GPT
@@ -263,12 +264,10 @@ def fit_tt(
 
 def load_tt(directory: Path, device: torch.device) -> tuple[TrajectoryModel, dict[str, Any]]:
     """The model ``fit_tt`` saved in ``directory`` and its JSON document."""
-    doc = load_model_document(directory, NAME)
-    config = from_dict(TtConfig, doc["extra"]["config"])
-    obs_dim, spec = int(doc["spec"]["obs_dim"]), ActionSpec.from_json(doc["spec"]["action_spec"])
-    model = TrajectoryModel(obs_dim, spec, config).to(device)
+    f = read_fitted(directory, NAME, TtConfig)
+    model = TrajectoryModel(f.obs_dim, f.action_spec, f.config).to(device)
     load_weights(directory, NAME, model, device)
-    return model, doc
+    return model, f.doc
 
 
 # ---------------------------------------------------------------------------------------------
