@@ -8,14 +8,16 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
-from unrest.config import ConfigError
-from unrest.evaluation.evaluate import ExpertPolicy
+from unrest.config import ConfigError, resolve_fit_config
+from unrest.evaluation.evaluate import ExpertPolicy, load_policy
 from unrest.pipeline.benchmark import (
     ENTRIES,
     EXPERT,
     SUITES,
+    TOWN_SETTINGS,
     Entry,
     Scale,
     entry_config,
@@ -169,3 +171,28 @@ def test_smoke_suite_writes_every_table(tmp_path: Path) -> None:
     entries = {e.name for e in ENTRIES} | {EXPERT}
     assert {r["entry"] for r in rows} == entries
     assert not [r for r in rows if r.get("failed") == "True"]
+
+
+@pytest.mark.parametrize("suite_name", sorted(SUITES))
+def test_every_town_suite_policy_acts_on_the_current_observation(suite_name: str) -> None:
+    # The inertia fix (TOWN_SETTINGS) holds for every entry, at whatever preset a scale picks.
+    suite = scaled(SUITES[suite_name], Scale(preset="tiny", steps=5))
+    for entry in suite.entries:
+        config = entry_config(suite, entry, 0)
+        assert (config.policy.context, config.tt.context_transitions) == (1, 0), entry.name
+
+
+@pytest.mark.parametrize("context", [1, 4])
+def test_a_policy_of_context_1_ignores_what_came_before(tmp_path: Path, context: int) -> None:
+    # Two rows reach the same observation after different histories: at context 1 (the town
+    # suites') they act alike, so standing before cannot keep a policy standing; at 4 they differ.
+    dataset = expert_dataset("unrest/ToyDriving-v0", 6, seed=0, progress=False)
+    sets = [*TOWN_SETTINGS, f"policy.context={context}", "policy.train.steps=20"]
+    fit(resolve_fit_config("tiny", assignments=sets, method="bc"), dataset, tmp_path / "bc")
+    planner = load_policy(tmp_path / "bc", n_envs=2)
+    planner.reset()
+    states = dataset.episodes[0].states
+    for t in range(3):  # row 0: the episode's first states; row 1: its last ones
+        planner.act(np.stack([states[t], states[-1 - t]]), np.zeros(2))
+    now = planner.act(np.stack([states[5], states[5]]), np.zeros(2))
+    assert np.array_equal(now[0], now[1]) == (context == 1)
