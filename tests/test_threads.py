@@ -50,7 +50,7 @@ def test_a_request_beats_the_environment_which_beats_the_policy() -> None:
     policy = choose_threads(LARGE, environ={}, cores=8, idle=8)
     assert (policy.threads, policy.reason) == (
         8,
-        "large model, 8 cores, 8.0 idle by the load average",
+        "large model, 8 cores, 8.0 idle",
     )
     # a request, even of 1, wins over small work; "default" leaves torch's count
     assert choose_threads(1.0, requested=6, environ={}, cores=8).threads == 6
@@ -106,6 +106,7 @@ def test_other_processes_load_means_fewer_threads(monkeypatch: pytest.MonkeyPatc
 
 def test_this_process_own_threads_are_not_other_load(monkeypatch: pytest.MonkeyPatch) -> None:
     # 2 cores busy for 10 minutes by this process: all of the load average of 2.0 is its own
+    monkeypatch.setattr(threads, "_others_busy", lambda: None)  # no /proc/stat: the fallback
     cpu = [0.0]
     monkeypatch.setattr(threads, "_cpu_seconds", lambda: cpu[0])
     monkeypatch.setattr(threads, "_state", threads._State(wall=threads.time.monotonic() - 600))
@@ -200,3 +201,44 @@ def test_the_cli_applies_threads_before_the_command(
     result = runner.invoke(app, ["info", "--data", str(tiny_data)])
     assert result.exit_code == 2
     assert "error: UNREST_THREADS='lots'" in result.output
+
+
+def stat_line(busy: int, idle: int) -> str:
+    """A ``/proc/stat`` head with ``busy`` ticks of user time and ``idle`` of idle time."""
+    return f"cpu  {busy} 0 0 {idle} 0 0 0 0 0 0\ncpu0 0 0 0 0 0 0 0 0 0 0\n"
+
+
+def test_the_proc_stat_sample_counts_other_processes_now(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # 2 CPUs; over the sample the machine's ticks are 3 busy for every 1 idle: 1.5 CPUs busy.
+    stat = tmp_path / "stat"
+    ticks = [1000, 1000]  # busy, idle
+    stat.write_text(stat_line(*ticks))
+    own = [0.0]
+
+    def sleep(seconds: float) -> None:
+        ticks[0], ticks[1] = ticks[0] + 75, ticks[1] + 25
+        stat.write_text(stat_line(*ticks))
+        own[0] += own_use * seconds  # this process's threads during the sample
+
+    monkeypatch.setattr(threads.time, "sleep", sleep)
+    monkeypatch.setattr(threads, "_cpu_seconds", lambda: own[0])
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    own_use = 0.0
+    assert threads._others_busy(0.25, stat) == pytest.approx(1.5)
+    own_use = 0.5  # half a CPU of it was this process: others kept 1.0 busy
+    assert threads._others_busy(0.25, stat) == pytest.approx(1.0)
+    assert threads._others_busy(0.25, tmp_path / "missing") is None
+
+
+def test_a_job_that_just_ended_does_not_count_against_an_idle_machine(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The load average still holds a minute-old demo (1.9 of 2 CPUs); the sample finds them idle.
+    monkeypatch.setattr(os, "getloadavg", lambda: (1.9, 1.0, 0.5))
+    monkeypatch.setattr(threads, "_others_busy", lambda: 0.0)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(os, "cpu_count", lambda: 2)
+    assert idle_cores() == 2.0
+    assert choose_threads(LARGE, environ={}, cores=2).threads == 2

@@ -15,8 +15,12 @@ The rule, first match wins:
    ``UNREST_THREADS=default`` or ``--threads -1`` leaves torch's own default, for comparisons);
 3. 1 thread for small work (``training_work`` below ``SMALL_WORK``), or where this process
    has one core (affinity, cgroup CPU quota);
-4. else the cores this process has that other processes leave idle (the 1-minute load average
-   less this process's own part), at least 1 and at most ``MAX_THREADS``.
+4. else the cores this process has that other processes leave idle, at least 1 and at most
+   ``MAX_THREADS``: measured over ``SAMPLE_SECONDS`` from ``/proc/stat`` (the machine's busy
+   CPU time less this process's own), else from the 1-minute load average less this process's
+   own part. The sample comes first because the load average lags: a job that ended a minute
+   ago still reads as most of a busy core (issue 14's "after" demo chose 1 thread on an idle
+   machine for that reason).
 
 This module imports only the standard library and torch, so any module may use it.
 """
@@ -47,6 +51,11 @@ MAX_THREADS = 8
 TORCH_DEFAULT = -1
 """``requested`` value (``--threads -1``, ``UNREST_THREADS=default``): leave torch's default."""
 
+SAMPLE_SECONDS = 0.25
+"""How long the ``/proc/stat`` sample of the other processes' CPU use lasts: long enough to
+average over a busy process's scheduling slices, short beside any training it sizes."""
+
+PROC_STAT = Path("/proc/stat")
 CGROUP_ROOT = Path("/sys/fs/cgroup")
 PROC_CGROUP = Path("/proc/self/cgroup")
 LOAD_TAU = 60.0  # seconds: the kernel's damping of the 1-minute load average
@@ -170,10 +179,43 @@ def _others_load() -> float | None:
     return max(0.0, load - _state.own_load)
 
 
+def _machine_jiffies(stat: Path) -> tuple[int, int] | None:
+    """(busy, total) CPU time of the whole machine since boot, in clock ticks, from the
+    ``cpu`` line of ``/proc/stat`` (idle and iowait are not busy; guest time is already in
+    user and nice, so it is left out)."""
+    try:
+        fields = stat.read_text().split("\n", 1)[0].split()
+        if fields[0] != "cpu":
+            return None
+        ticks = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    except (OSError, ValueError, IndexError):
+        return None
+    total = sum(ticks)
+    return total - ticks[3] - ticks[4], total
+
+
+def _others_busy(seconds: float = SAMPLE_SECONDS, stat: Path = PROC_STAT) -> float | None:
+    """How many of the machine's CPUs other processes kept busy over the next ``seconds``
+    (this process sleeps meanwhile; its own threads' use is subtracted), or None where
+    ``/proc/stat`` is not there."""
+    before, own = _machine_jiffies(stat), _cpu_seconds()
+    if before is None:
+        return None
+    time.sleep(seconds)
+    after, own = _machine_jiffies(stat), _cpu_seconds() - own
+    if after is None or after[1] <= before[1]:
+        return None
+    cpus = os.cpu_count() or 1
+    busy = (after[0] - before[0]) / (after[1] - before[1]) * cpus  # busy CPUs, all processes
+    return max(0.0, busy - own / seconds)
+
+
 def idle_cores(load: float | None = None) -> float | None:
-    """Of the CPUs this process may run on, how many other processes leave idle: their
-    1-minute load (``load``; read when None) spread over the machine's CPUs. None when
-    the load is unknown."""
+    """Of the CPUs this process may run on, how many other processes leave idle: their busy
+    CPUs (``load``; when None, ``/proc/stat`` sampled now, else the 1-minute load average)
+    spread over the machine's CPUs. None when neither can be read."""
+    if load is None:
+        load = _others_busy()
     if load is None:
         load = _others_load()
     if load is None:
@@ -228,7 +270,7 @@ def choose_threads(
     idle = idle_cores() if idle is None else idle
     free = cores if idle is None else math.floor(idle + 0.5)
     threads = max(1, min(cores, free, MAX_THREADS))
-    spare = "" if idle is None else f", {max(0.0, idle):.1f} idle by the load average"
+    spare = "" if idle is None else f", {max(0.0, idle):.1f} idle"
     size = "" if work_size is None else "large model, "
     return ThreadChoice(threads, f"{size}{where}{spare}")
 

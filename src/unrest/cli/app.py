@@ -79,7 +79,8 @@ def guard(fn: Callable[..., Any]) -> Callable[..., Any]:
 THREADS_HELP = (
     "torch threads of this command. 0: the policy, per model: 1 for small models (the tiny "
     "preset: parameters x batch < 5e7) or on one core, else the cores this process gets "
-    "(affinity, cgroup quota) that other processes leave idle by the 1-minute load average, "
+    "(affinity, cgroup quota) that other processes leave idle (a 0.25 s sample of /proc/stat, "
+    "else the 1-minute load average), "
     "at most 8; UNREST_THREADS, then OMP_NUM_THREADS, override the policy. -1: torch's "
     "default (one per CPU)."
 )
