@@ -244,8 +244,10 @@ def plot(args: argparse.Namespace, points: list[dict[str, Any]]) -> None:
                 [q["high"] - q["driving_score"] for q in line],
             ]
             ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=method)
+        ax.set_xscale("log")
+        ax.set_xticks(args.budgets, [f"{b:,}" for b in args.budgets])
+        ax.minorticks_off()
         ax.set(
-            xscale="log",
             xlabel="optimiser steps",
             ylabel="driving score (training scenario)",
             title=f"preset {preset}",

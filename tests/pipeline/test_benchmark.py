@@ -196,3 +196,14 @@ def test_a_policy_of_context_1_ignores_what_came_before(tmp_path: Path, context:
         planner.act(np.stack([states[t], states[-1 - t]]), np.zeros(2))
     now = planner.act(np.stack([states[5], states[5]]), np.zeros(2))
     assert np.array_equal(now[0], now[1]) == (context == 1)
+
+
+def test_the_cpu_suite_is_the_learning_curves_budget() -> None:
+    # results/curves/README.md: tiny, 2,000 steps a model (ACT's critic its preset's 3,000).
+    suite = SUITES["paper-cpu"]
+    assert (suite.eval_episodes, suite.side_eval_episodes, suite.collect_episodes) == (30, 10, 200)
+    for entry in suite.entries:
+        config = entry_config(suite, entry, 0)
+        steps = (config.policy.train.steps, config.returns.train.steps, config.iql.train.steps)
+        assert steps == (2000, 2000, 2000), entry.name
+        assert (config.act.train.steps, config.policy.gpt.n_embd) == (3000, 32), entry.name

@@ -67,7 +67,10 @@ def benchmark(
     suite: Annotated[
         str,
         typer.Option(
-            "--suite", help="smoke (small data, few routes, < 15 min on 2 cores) or paper"
+            "--suite",
+            help="smoke (small data, few routes, < 15 min on 2 cores), paper (the paper's "
+            "sizes) or paper-cpu (the paper's tables at the tiny preset and 2,000 steps per model, "
+            "the learning curves' budget: results/curves)",
         ),
     ] = "smoke",
     seeds: Annotated[
@@ -101,7 +104,7 @@ def benchmark(
         typer.Option(
             "--collect-episodes",
             min=1,
-            help="expert episodes in the training dataset (smoke: 24, paper: 400)",
+            help="expert episodes in the training dataset (smoke: 24, paper: 400, paper-cpu: 200)",
         ),
     ] = None,
     eval_episodes: Annotated[

@@ -170,6 +170,18 @@ SUITES = {
                   "policy.train.max_steps=40000", "segmentation.eps_quantile=0.95"),
         env_kwargs=(), scenarios=SCENARIOS, entries=ENTRIES,
     ),
+    # The paper suite at the CPU scale of the learning curves (results/curves/README.md): the
+    # tiny preset at 2,000 optimiser steps per model, where every method's curve peaked on
+    # the curves' own evaluation seeds (ACT's critic keeps the preset's 3,000: its TD backups
+    # need more steps than a regression), on 200 autopilot episodes.
+    "paper-cpu": Suite(
+        name="paper-cpu", collect_episodes=200, eval_episodes=30, side_eval_episodes=10,
+        preset="tiny",
+        settings=(*TOWN_SETTINGS,
+                  *(f"{m}.train.steps=2000" for m in TRAINED_MODELS if m != "act"),
+                  "segmentation.eps_quantile=0.95"),
+        env_kwargs=(), scenarios=SCENARIOS, entries=ENTRIES,
+    ),
 }  # fmt: skip
 
 METRICS = (
