@@ -12,7 +12,9 @@ test: setup
 	.venv/bin/ruff format --check src tests benchmarks
 	.venv/bin/mypy
 	@# pytest exits 5 when it collects nothing: say so instead of failing on it.
-	.venv/bin/pytest || { rc=$$?; [ $$rc -eq 5 ] && echo "pytest collected no tests" || exit $$rc; }
+	@# One process per core (each test file whole in one of them), at most 4: conftest gives each
+	@# one torch thread, so the processes do not oversubscribe the cores.
+	.venv/bin/pytest -n auto --maxprocesses 4 --dist loadfile || { rc=$$?; [ $$rc -eq 5 ] && echo "pytest collected no tests" || exit $$rc; }
 
 bench: setup
 	.venv/bin/python benchmarks/run_all.py
