@@ -158,10 +158,13 @@ def test_an_ablation_reuses_the_base_runs_return_ensembles(tmp_path: Path) -> No
     )
 
 
-def test_smoke_suite_writes_every_table(tmp_path: Path) -> None:
-    # About 2 minutes on 2 idle cores: every method, ablation, variant and sensitivity point
-    # fitted and evaluated on both scenarios, in one worker pool.
-    tables = run_benchmark("smoke", [2022], tmp_path, progress=False)
+def test_smoke_suite_writes_every_table(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Every method, ablation, variant and sensitivity point fitted and evaluated, on the
+    # training scenario, in one worker process (make test runs other test files beside it);
+    # both scenarios' tables are the row tests' part.
+    smoke = SUITES["smoke"]
+    monkeypatch.setitem(SUITES, "smoke", replace(smoke, scenarios=smoke.scenarios[:1]))
+    tables = run_benchmark("smoke", [2022], tmp_path, workers=1, progress=False)
     for entry in ENTRIES:
         assert entry.name in tables[entry.table]
     assert EXPERT in tables["main"]
