@@ -173,13 +173,16 @@ SUITES = {
     # The paper suite at the CPU scale of the learning curves (results/curves/README.md): the
     # tiny preset at 2,000 optimiser steps per model, where every method's curve peaked on
     # the curves' own evaluation seeds (ACT's critic keeps the preset's 3,000: its TD backups
-    # need more steps than a regression), on 200 autopilot episodes.
+    # need more steps than a regression), on 200 autopilot episodes. TT plans one transition
+    # ahead: a town transition is 41 tokens, and its beam search at the tiny preset's horizon
+    # 3 took 397 ms of CPU a step on the town (137 at beam 4 and horizon 2, 18 at horizon 1;
+    # session 6), which Table 1's 180 episodes per seed cannot afford on 2 cores.
     "paper-cpu": Suite(
         name="paper-cpu", collect_episodes=200, eval_episodes=30, side_eval_episodes=10,
         preset="tiny",
         settings=(*TOWN_SETTINGS,
                   *(f"{m}.train.steps=2000" for m in TRAINED_MODELS if m != "act"),
-                  "segmentation.eps_quantile=0.95"),
+                  "segmentation.eps_quantile=0.95", "tt.horizon=1"),
         env_kwargs=(), scenarios=SCENARIOS, entries=ENTRIES,
     ),
 }  # fmt: skip
