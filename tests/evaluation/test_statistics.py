@@ -52,3 +52,13 @@ def test_episode_scores_keep_the_pairs_and_drop_failures() -> None:
     a, b = episode_scores(rows, "x", entry="A"), episode_scores(rows, "x", entry="B")
     assert a == {1: {0: 2.0}} and b == {1: {0: 1.0, 1: 3.0}}
     np.testing.assert_array_equal(paired_matrix(a, b), [[1.0]])
+
+
+def test_an_interval_is_the_same_for_the_same_seed_and_leaves_numpy_as_it_was() -> None:
+    # rliable resamples from numpy's global generator, whatever random_state it is given.
+    scores = np.random.default_rng(0).normal(size=(10, 2))
+    np.random.seed(7)
+    before = np.random.get_state()[1].copy()
+    assert interval(scores, seed=3) == interval(scores, seed=3)
+    assert interval(scores, seed=3) != interval(scores, seed=4)
+    assert np.array_equal(np.random.get_state()[1], before)

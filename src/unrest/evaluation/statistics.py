@@ -10,7 +10,8 @@ share cancels: every method of a benchmark drives the same routes, seeds and tra
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+import contextlib
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,6 +38,20 @@ class Interval:
         return f"{self.mean:.{digits}f} [{self.low:.{digits}f}, {self.high:.{digits}f}]"
 
 
+@contextlib.contextmanager
+def seeded_numpy(seed: int) -> Iterator[None]:
+    """numpy's global generator seeded for the block, and restored after it. rliable's
+    ``StratifiedBootstrap.update_indices`` draws its resamples from ``np.random.choice``, not
+    from the ``random_state`` it is given (rliable 1.2 with arch 7), so only the global
+    generator makes its intervals reproducible."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
 def interval(scores: np.ndarray, seed: int = 0, reps: int = REPS) -> Interval:
     """Mean of ``scores`` [episodes, seeds] and its stratified bootstrap CI."""
     from rliable import library as rly
@@ -44,13 +59,14 @@ def interval(scores: np.ndarray, seed: int = 0, reps: int = REPS) -> Interval:
     scores = np.asarray(scores, dtype=np.float64)
     if scores.size == 0:
         raise ValueError("no scores to estimate from")
-    point, ci = rly.get_interval_estimates(
-        {"m": scores},
-        lambda x: np.array([x.mean()]),
-        reps=reps,
-        confidence_interval_size=LEVEL,
-        random_state=np.random.RandomState(seed),
-    )
+    with seeded_numpy(seed):
+        point, ci = rly.get_interval_estimates(
+            {"m": scores},
+            lambda x: np.array([x.mean()]),
+            reps=reps,
+            confidence_interval_size=LEVEL,
+            random_state=np.random.RandomState(seed),
+        )
     return Interval(float(point["m"][0]), float(ci["m"][0, 0]), float(ci["m"][1, 0]), scores.size)
 
 

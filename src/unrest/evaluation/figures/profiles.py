@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from unrest.evaluation.figures.style import DPI, save
-from unrest.evaluation.statistics import LEVEL, REPS, episode_scores, score_matrix
+from unrest.evaluation.statistics import LEVEL, REPS, episode_scores, score_matrix, seeded_numpy
 
 
 def read_episode_rows(path: Path) -> list[dict[str, Any]]:
@@ -61,9 +61,10 @@ def plot_performance_profiles(
                 scores[name] = matrix.reshape(-1, 1)  # every (episode, seed) run of one task
         if not scores:
             continue
-        profiles, cis = rly.create_performance_profile(
-            scores, taus, reps=REPS, confidence_interval_size=LEVEL
-        )
+        with seeded_numpy(0):
+            profiles, cis = rly.create_performance_profile(
+                scores, taus, reps=REPS, confidence_interval_size=LEVEL
+            )
         plot_utils.plot_performance_profiles(
             profiles, taus, performance_profile_cis=cis, ax=ax, xlabel=f"{key} threshold tau",
             ylabel="share of runs with score > tau",
