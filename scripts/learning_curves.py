@@ -191,9 +191,9 @@ def write_results(args: argparse.Namespace, files: list[Any], labels: list[Any])
                 "n": estimate.n,
             }
         )
+    expert = next(q["driving_score"] for q in points if q["method"] == EXPERT)
     budgets = {}
     for preset in args.presets:
-        expert = next(q["driving_score"] for q in points if q["method"] == EXPERT)
         reached = [
             q["steps"]
             for q in points
@@ -214,10 +214,10 @@ def write_results(args: argparse.Namespace, files: list[Any], labels: list[Any])
     (args.out / "curves.json").write_text(
         json.dumps({"settings": settings, "points": points, "budgets": budgets}, indent=2) + "\n"
     )
-    plot(args, points)
+    plot(args, points, expert)
 
 
-def plot(args: argparse.Namespace, points: list[dict[str, Any]]) -> None:
+def plot(args: argparse.Namespace, points: list[dict[str, Any]], expert: float) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -232,7 +232,6 @@ def plot(args: argparse.Namespace, points: list[dict[str, Any]]) -> None:
     )
     for ax, preset in zip(axes[0], args.presets, strict=True):
         mine = [q for q in points if q["preset"] == preset]
-        expert = next(q["driving_score"] for q in points if q["method"] == EXPERT)
         ax.axhline(expert, color="k", lw=1, label="autopilot")
         ax.axhline(COMPETENT * expert, color="k", lw=1, ls="--", label=f"{COMPETENT:.0%} of it")
         for method in args.methods:
