@@ -210,4 +210,7 @@ def test_the_cpu_suite_is_the_learning_curves_budget() -> None:
         steps = (config.policy.train.steps, config.returns.train.steps, config.iql.train.steps)
         assert steps == (2000, 2000, 2000), entry.name
         assert (config.act.train.steps, config.policy.gpt.n_embd) == (3000, 32), entry.name
-        assert config.tt.horizon == 1, entry.name  # TT's CPU cut (the suite's comment)
+        # the planners' and CQL's CPU cuts (the suite's comment)
+        tt = (config.tt.horizon, config.tt.beam, config.tt.expand, config.tt.context)
+        assert tt == (1, 4, 1, 2), entry.name
+        assert (config.splt.horizon, config.cql.n_action_samples) == (1, 4), entry.name

@@ -173,16 +173,24 @@ SUITES = {
     # The paper suite at the CPU scale of the learning curves (results/curves/README.md): the
     # tiny preset at 2,000 optimiser steps per model, where every method's curve peaked on
     # the curves' own evaluation seeds (ACT's critic keeps the preset's 3,000: its TD backups
-    # need more steps than a regression), on 200 autopilot episodes. TT plans one transition
-    # ahead: a town transition is 41 tokens, and its beam search at the tiny preset's horizon
-    # 3 took 397 ms of CPU a step on the town (137 at beam 4 and horizon 2, 18 at horizon 1;
-    # session 6), which Table 1's 180 episodes per seed cannot afford on 2 cores.
+    # need more steps than a regression), on 200 autopilot episodes. The planners and CQL are
+    # cut so that 3 seeds fit a working session on 2 cores (CPU per town step or per optimiser
+    # step on one free core, results/paper/README.md):
+    # * TT plans one transition ahead with 4 beams and 1 draw each: a town transition is 41
+    #   tokens, and its beam search at the tiny preset's beam 8, horizon 3 took 397 ms a step
+    #   (19.5 at horizon 1, 11.1 at beam 4 and expand 1). Planning from no past transition, one
+    #   step ahead, reads 2 transitions at most, so it trains on windows of 2: 0.14 s a step
+    #   against 0.6-0.8 for the preset's 6.
+    # * SPLT plans one step ahead: 5.9 ms a step against 21.8 at the preset's horizon 3.
+    # * CQL's penalty samples 4 actions per kind, not JaxCQL's 10: 0.11 s a step against 0.24.
     "paper-cpu": Suite(
         name="paper-cpu", collect_episodes=200, eval_episodes=30, side_eval_episodes=10,
         preset="tiny",
         settings=(*TOWN_SETTINGS,
                   *(f"{m}.train.steps=2000" for m in TRAINED_MODELS if m != "act"),
-                  "segmentation.eps_quantile=0.95", "tt.horizon=1"),
+                  "segmentation.eps_quantile=0.95",
+                  "tt.horizon=1", "tt.beam=4", "tt.expand=1", "tt.context=2",
+                  "splt.horizon=1", "cql.n_action_samples=4"),
         env_kwargs=(), scenarios=SCENARIOS, entries=ENTRIES,
     ),
 }  # fmt: skip
