@@ -50,8 +50,22 @@ def test_episode_scores_keep_the_pairs_and_drop_failures() -> None:
         {"entry": "B", "train_seed": 1, "episode": 1, "x": 3.0},
     ]
     a, b = episode_scores(rows, "x", entry="A"), episode_scores(rows, "x", entry="B")
-    assert a == {1: {0: 2.0}} and b == {1: {0: 1.0, 1: 3.0}}
+    assert a == {1: {("", 0): 2.0}} and b == {1: {("", 0): 1.0, ("", 1): 3.0}}
     np.testing.assert_array_equal(paired_matrix(a, b), [[1.0]])
+
+
+def test_episode_scores_keep_each_weathers_episodes_apart() -> None:
+    # A scenario's weathers each count their episodes from 0 (one results file per weather).
+    rows = [
+        {"entry": e, "train_seed": 1, "weather": w, "episode": i, "x": x + (e == "A")}
+        for e in ("A", "B")
+        for w, x0 in (("WetNoon", 0.0), ("ClearSunset", 10.0))
+        for i, x in enumerate((x0, x0 + 1.0))
+    ]
+    a, b = episode_scores(rows, "x", entry="A"), episode_scores(rows, "x", entry="B")
+    assert sorted(b[1].values()) == [0.0, 1.0, 10.0, 11.0]
+    assert score_matrix(a).shape == (4, 1)
+    np.testing.assert_array_equal(paired_matrix(a, b), np.ones((4, 1)))
 
 
 def test_an_interval_is_the_same_for_the_same_seed_and_leaves_numpy_as_it_was() -> None:

@@ -70,7 +70,13 @@ def interval(scores: np.ndarray, seed: int = 0, reps: int = REPS) -> Interval:
     return Interval(float(point["m"][0]), float(ci["m"][0, 0]), float(ci["m"][1, 0]), scores.size)
 
 
-def score_matrix(scores: Mapping[int, Mapping[int, float]]) -> np.ndarray:
+# An episode of a benchmark is its weather and its index in that weather's results file: each
+# weather's file counts its episodes from 0, so the index alone would merge a scenario's
+# weathers (and keep only the last one read).
+EpisodeKey = tuple[str, int]
+
+
+def score_matrix(scores: Mapping[int, Mapping[Any, float]]) -> np.ndarray:
     """{seed: {episode: score}} -> [episodes, seeds], keeping the episodes every seed has (so
     the strata are equal-sized, as the bootstrap needs; a failed episode drops out)."""
     seeds = sorted(scores)
@@ -81,7 +87,7 @@ def score_matrix(scores: Mapping[int, Mapping[int, float]]) -> np.ndarray:
 
 
 def paired_matrix(
-    a: Mapping[int, Mapping[int, float]], b: Mapping[int, Mapping[int, float]]
+    a: Mapping[int, Mapping[Any, float]], b: Mapping[int, Mapping[Any, float]]
 ) -> np.ndarray:
     """[episodes, seeds] of a - b over the (seed, episode) pairs both have."""
     both = {
@@ -93,15 +99,16 @@ def paired_matrix(
 
 def episode_scores(
     rows: Iterable[Mapping[str, Any]], key: str, scale: float = 1.0, **where: Any
-) -> dict[int, dict[int, float]]:
-    """{train_seed: {episode: scale * row[key]}} of the rows matching ``where`` (e.g.
-    ``entry="UNREST", scenario="train_town"``), failed episodes left out."""
-    out: dict[int, dict[int, float]] = {}
+) -> dict[int, dict[EpisodeKey, float]]:
+    """{train_seed: {(weather, episode): scale * row[key]}} of the rows matching ``where``
+    (e.g. ``entry="UNREST", scenario="train_town"``), failed episodes left out."""
+    out: dict[int, dict[EpisodeKey, float]] = {}
     for r in rows:
         if r.get("failed") or any(r.get(k) != v for k, v in where.items()):
             continue
         value = r.get(key)
         if isinstance(value, bool | int | float):
             episodes = out.setdefault(int(r["train_seed"]), {})
-            episodes[int(r.get("episode", len(episodes)))] = scale * float(value)
+            episode = (str(r.get("weather", "")), int(r.get("episode", len(episodes))))
+            episodes[episode] = scale * float(value)
     return out
