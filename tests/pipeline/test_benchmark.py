@@ -1,4 +1,4 @@
-"""The experiment runner: tables from per-episode rows, stage reuse, and the smoke suite."""
+"""The experiment runner: suites and scales, stage reuse, and the smoke suite."""
 
 from __future__ import annotations
 
@@ -15,7 +15,6 @@ from unrest.config import ConfigError, resolve_fit_config
 from unrest.evaluation.evaluate import ExpertPolicy, load_policy
 from unrest.pipeline.benchmark import (
     ENTRIES,
-    EXPERT,
     SUITES,
     TOWN_SETTINGS,
     Entry,
@@ -23,56 +22,14 @@ from unrest.pipeline.benchmark import (
     entry_config,
     episodes_of,
     evaluation_files,
-    markdown_table,
     record_suite,
     reuse_stages,
     run_benchmark,
     scaled,
-    write_tables,
 )
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
-
-
-def rows_for(entry: str, scores: dict[int, list[float]]) -> list[dict[str, object]]:
-    return [
-        {"entry": entry, "scenario": "train_town", "train_seed": seed, "driving_score": s,
-         "success": s > 50, "route_completion": s, "infraction_penalty": 1.0,
-         "normalized_reward": 0.5}
-        for seed, values in scores.items() for s in values
-    ]  # fmt: skip
-
-
-def test_tables_report_the_mean_and_its_bootstrap_interval_over_seeds_and_episodes(
-    tmp_path: Path,
-) -> None:
-    suite = replace(SUITES["smoke"], scenarios=SUITES["smoke"].scenarios[:1])
-    rows = rows_for("UNREST", {1: [80.0, 40.0], 2: [100.0, 100.0]}) + rows_for(EXPERT, {1: [90.0]})
-    rows.append({"entry": "UNREST", "scenario": "train_town", "train_seed": 2, "failed": True})
-    text = markdown_table(suite, rows, ["UNREST", EXPERT, "DT"])
-    unrest_line = next(line for line in text.splitlines() if line.startswith("| UNREST"))
-    # Seed 2's failed episode drops out, so each seed keeps its first two episodes: mean 80,
-    # and the bootstrap interval lies inside the range of the per-seed resamples.
-    cells = unrest_line.split(" | ")
-    assert cells[1].startswith("80.00 [") and cells[2].startswith("75.00 [")
-    low, high = (float(x) for x in cells[1][len("80.00 [") : -1].split(", "))
-    assert 60.0 <= low < 80.0 < high <= 100.0
-    assert "| DT | - |" in text
-    tables = write_tables(suite, rows, tmp_path)
-    assert EXPERT in tables["main"].splitlines()[-1]
-    assert (tmp_path / "table_paired.md").read_text() == tables["paired"]
-    assert (tmp_path / "table_ablation.md").is_file()
-    sensitivity = json.loads((tmp_path / "sensitivity.json").read_text())
-    assert {
-        "param": "H",
-        "value": 100.0,
-        "metric": "driving_score",
-        "scenario": "train_town",
-        "mean": 80.0,
-        "std": 20.0,
-        "n": 2,
-    } in sensitivity
-    assert (tmp_path / "all_episodes.csv").read_text().count("\n") == len(rows) + 1
+from unrest.pipeline.tables import EXPERT
 
 
 def test_a_scale_replaces_the_suites_sizes_and_every_models_steps() -> None:

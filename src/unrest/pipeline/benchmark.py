@@ -5,10 +5,12 @@ entry of the suite (the paper's Table 1 methods, Tables 2-3 ablations, Tables 8-
 evaluate each on the training-town scenario and on the new-town scenario with the same routes
 and seeds, and write
 
-* ``table_main.md`` (paper Table 1 layout, the autopilot expert last), ``table_ablation.md``,
-  ``table_variants.md``: the mean and its 95% stratified bootstrap CI over seeds x episodes,
-  and ``table_paired.md``: UNREST minus each Table 1 entry on the same seeds and episodes;
-* ``eval/ENTRY/SCENARIO/seed_S.jsonl`` per-episode results, and ``all_episodes.csv``.
+* the tables of ``unrest.pipeline.tables``: ``table_main.md`` (paper Table 1 layout, the
+  autopilot expert last), ``table_ablation.md``, ``table_variants.md``,
+  ``table_sensitivity.md``: the mean and its 95% stratified bootstrap CI over seeds x
+  episodes; ``table_paired.md`` and ``table_paired_side.md``: UNREST minus each other entry
+  on the same seeds and episodes; ``table_endings.md``: how the episodes ended;
+* ``eval/ENTRY/SCENARIO/WEATHER_seed_S.jsonl`` per-episode results, and ``all_episodes.csv``.
 
 Everything resumes: finished fits and episodes are skipped when the command is re-run.
 Entries whose settings only change the planner reuse the fitted run of their base entry, and
@@ -18,8 +20,6 @@ earlier stages, so that an ablation does not refit the return ensembles.
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import os
 import platform
@@ -30,7 +30,6 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from unrest._version import __version__
@@ -44,15 +43,14 @@ from unrest.evaluation.evaluate import (
     run_policy,
 )
 from unrest.evaluation.jobs import PolicyRecipe, Setting, freeze
-from unrest.evaluation.statistics import episode_scores, interval, paired_matrix, score_matrix
-from unrest.files import atomic_write_bytes, atomic_write_json
+from unrest.files import atomic_write_json
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
+from unrest.pipeline.tables import EXPERT, write_tables
 from unrest.runs import STAGES, is_finished, stage_config
 from unrest.threads import available_cores
 
 TOWN_ENV = "unrest/Town-v0"
-EXPERT = "Expert (autopilot)"
 
 
 @dataclass(frozen=True)
@@ -194,14 +192,6 @@ SUITES = {
         env_kwargs=(), scenarios=SCENARIOS, entries=ENTRIES,
     ),
 }  # fmt: skip
-
-METRICS = (
-    ("driving_score", "Driving score"),
-    ("success", "Success rate"),
-    ("route_completion", "Route completion"),
-    ("infraction_penalty", "Infraction score"),
-    ("normalized_reward", "Normalised reward"),
-)
 
 
 @dataclass(frozen=True)
@@ -353,7 +343,7 @@ def run_benchmark(
     rows: list[dict[str, Any]] = []
     for f in files:  # the last row of an episode counts (a retried one supersedes its failure)
         rows += [r for i, r in sorted(finished_episodes(f.out).items()) if i < f.episodes]
-    return write_tables(suite, rows, out)
+    return write_tables(suite, rows, out, BASE_SWEEP)
 
 
 def fitted_run(
@@ -426,109 +416,3 @@ def slug(name: str) -> str:
     """A file name for an entry: each run of other characters one "_", dots kept
     (``eps = q0.9`` -> ``eps_q0.9``, not ``eps___q0_9``)."""
     return re.sub(r"[^a-z0-9.]+", "_", name.lower()).strip("_.")
-
-
-def per_seed_means(rows: list[dict[str, Any]], entry: str, scenario: str, key: str) -> np.ndarray:
-    seeds: dict[int, list[float]] = {}
-    for r in rows:
-        if r.get("entry") == entry and r.get("scenario") == scenario and not r.get("failed"):
-            value = r.get(key)
-            if isinstance(value, int | float):
-                seeds.setdefault(int(r["train_seed"]), []).append(float(value))
-    scale = 100.0 if key == "success" else 1.0  # percentages, as the paper's tables
-    return np.array([np.mean(v) * scale for v in seeds.values()])
-
-
-def _scores(rows: list[dict[str, Any]], entry: str, scenario: str, key: str) -> Any:
-    scale = 100.0 if key == "success" else 1.0  # percentages, as the paper's tables
-    return episode_scores(rows, key, scale, entry=entry, scenario=scenario)
-
-
-def markdown_table(suite: Suite, rows: list[dict[str, Any]], names: Sequence[str]) -> str:
-    """Per entry and metric: the mean and its 95% stratified bootstrap CI over seeds x
-    episodes (``unrest.evaluation.statistics``)."""
-    header = ["Method"] + [f"{label} ({s.name})" for s in suite.scenarios for _, label in METRICS]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for name in names:
-        cells = [name]
-        for scenario in suite.scenarios:
-            for key, _ in METRICS:
-                matrix = score_matrix(_scores(rows, name, scenario.name, key))
-                cells.append(interval(matrix).cell() if matrix.size else "-")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-PAIRED_METRICS = ("driving_score", "success")
-
-
-def paired_table(suite: Suite, rows: list[dict[str, Any]], names: Sequence[str]) -> str:
-    """UNREST minus each other entry on the same (seed, episode): the mean paired difference
-    and its 95% CI; * marks a CI that excludes 0."""
-    header = ["UNREST minus"] + [
-        f"{dict(METRICS)[key]} ({s.name})" for s in suite.scenarios for key in PAIRED_METRICS
-    ]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    for name in names:
-        cells = [name]
-        for scenario in suite.scenarios:
-            for key in PAIRED_METRICS:
-                diff = paired_matrix(
-                    _scores(rows, "UNREST", scenario.name, key),
-                    _scores(rows, name, scenario.name, key),
-                )
-                if not diff.size:
-                    cells.append("-")
-                    continue
-                estimate = interval(diff)
-                cells.append(estimate.cell() + (" *" if estimate.excludes_zero else ""))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def sensitivity_rows(suite: Suite, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Rows for the sensitivity figure (``unrest.evaluation.report``, paper Fig. 10)."""
-    points = [(param, value, "UNREST") for param, value in BASE_SWEEP.items()]
-    points += [(e.sweep[0], e.sweep[1], e.name) for e in suite.entries if e.sweep is not None]
-    out = []
-    for param, value, name in points:
-        for scenario in suite.scenarios:
-            for key, _ in METRICS:
-                values = per_seed_means(rows, name, scenario.name, key)
-                if values.size:
-                    out.append(
-                        {
-                            "param": param,
-                            "value": value,
-                            "metric": key,
-                            "scenario": scenario.name,
-                            "mean": float(values.mean()),
-                            "std": float(values.std()),
-                            "n": int(values.size),
-                        }
-                    )
-    return out
-
-
-def write_tables(suite: Suite, rows: list[dict[str, Any]], out: Path) -> dict[str, str]:
-    atomic_write_json(out / "sensitivity.json", sensitivity_rows(suite, rows))
-    tables = {}
-    for table in ("main", "ablation", "variants", "sensitivity"):
-        names = [e.name for e in suite.entries if e.table == table]
-        if table == "main":
-            names.append(EXPERT)
-        else:
-            names.insert(0, "UNREST")
-        text = markdown_table(suite, rows, names)
-        atomic_write_bytes(out / f"table_{table}.md", text.encode())
-        tables[table] = text
-    others = [e.name for e in suite.entries if e.table == "main" and e.name != "UNREST"]
-    tables["paired"] = paired_table(suite, rows, [*others, EXPERT])
-    atomic_write_bytes(out / "table_paired.md", tables["paired"].encode())
-    keys = sorted({k for r in rows for k, v in r.items() if not isinstance(v, dict | list)})
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=keys, extrasaction="ignore")
-    writer.writeheader()
-    writer.writerows(rows)
-    atomic_write_bytes(out / "all_episodes.csv", buffer.getvalue().encode())
-    return tables
