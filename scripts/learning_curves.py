@@ -12,7 +12,7 @@ policy's: the return ensembles, the truncated-return model and the predictor tra
 budget.
 
 Evaluation episodes use seeds 5,000,000 + 1000 * seed + i, which neither the benchmark (seeds
-from its training seeds up) nor the town's calibration (1,000,000+) evaluates on, so a budget
+10,000,000+) nor the town's calibration (1,000,000+) evaluates on, so a budget
 chosen here is not chosen on an evaluation seed of the suite. Everything resumes: finished fits
 and episodes are skipped when the command is re-run with the same arguments.
 
@@ -155,7 +155,11 @@ def main() -> None:
     def add(suite: Suite, label: tuple[str, str, int, int], recipe: PolicyRecipe) -> None:
         name = "/".join(map(str, label))
         eval_seed = EVAL_SEED + 1000 * label[3]
-        made = evaluation_files(suite, name, recipe, eval_seed, args.out, {}, args.eval_episodes)
+        # Both weathers from the same seed, as the committed curves were run (the benchmark
+        # gives each weather its own seeds).
+        made = evaluation_files(
+            suite, name, recipe, eval_seed, args.out, {}, args.eval_episodes, lambda s, _: s
+        )
         files.extend(made)
         labels.extend((*label, w) for w in range(len(made)))
 

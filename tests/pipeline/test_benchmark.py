@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from unrest.config import ConfigError, resolve_fit_config
+from unrest.config.options import check_seeds
 from unrest.evaluation.evaluate import ExpertPolicy, load_policy
 from unrest.pipeline.benchmark import (
     ENTRIES,
@@ -68,6 +69,29 @@ def test_table_1_entries_get_more_episodes_and_share_the_first_with_the_rest(
     for a, b in zip(main, ablation, strict=True):
         assert (a.setting.env_id, a.setting.env_kwargs, a.setting.seed) == (
             b.setting.env_id, b.setting.env_kwargs, b.setting.seed)  # fmt: skip
+
+
+def test_no_two_seeds_or_weathers_share_an_evaluation_route(tmp_path: Path) -> None:
+    suite = SUITES["paper-cpu"]
+    by_town: dict[str, list[int]] = {}  # another town's seeds are other routes
+    for seed in (2022, 2023, 2024):
+        for f in evaluation_files(suite, "UNREST", ExpertPolicy(), seed, tmp_path, {}, 30):
+            check_seeds(f.setting.seed, f.episodes)
+            first = f.setting.seed
+            by_town.setdefault(dict(f.setting.env_kwargs)["town"], []).extend(
+                range(first, first + f.episodes)
+            )
+    for seeds in by_town.values():
+        assert len(set(seeds)) == len(seeds) == 3 * 30
+        # none is a collection seed (from 0), nor the calibration's or the curves' (< 8e6)
+        assert min(seeds) >= 10_000_000
+
+
+def test_seeds_or_episodes_that_would_share_routes_are_refused(tmp_path: Path) -> None:
+    for seeds, scale in (([-1], Scale()), ([100_000], Scale()), ([1], Scale(eval_episodes=2002))):
+        with pytest.raises(ConfigError, match=r"seeds|eval-episodes"):
+            run_benchmark("smoke", seeds, tmp_path / "out", scale=scale)
+    assert not (tmp_path / "out").exists()
 
 
 def test_a_results_directory_refuses_another_scale_and_keeps_its_seeds(tmp_path: Path) -> None:

@@ -25,7 +25,7 @@ import os
 import platform
 import re
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -51,6 +51,21 @@ from unrest.runs import STAGES, is_finished, stage_config
 from unrest.threads import available_cores
 
 TOWN_ENV = "unrest/Town-v0"
+# Evaluation env seeds: the file of training seed S and weather w runs episode i on env seed
+# EVAL_SEEDS + 10,000 S + 1,000 w + i, so no two seeds or weathers share a route or traffic
+# draw (the bootstrap treats them as independent draws), and none is a dataset's (collection
+# seeds run from 0), the town calibration's (1,000,000+) or the learning curves' (5,000,000+
+# and the dev seeds 7,000,000+). Every entry of a seed drives the same episodes (pairing).
+EVAL_SEEDS = 10_000_000
+SEEDS_PER_WEATHER = 1_000
+WEATHERS_PER_SEED = 10
+MAX_TRAIN_SEED = 100_000
+
+
+def evaluation_seed(train_seed: int, weather: int) -> int:
+    """The env seed of episode 0 of training seed ``train_seed``'s file for the scenario's
+    weather number ``weather``."""
+    return EVAL_SEEDS + SEEDS_PER_WEATHER * (WEATHERS_PER_SEED * train_seed + weather)
 
 
 @dataclass(frozen=True)
@@ -301,6 +316,7 @@ def run_benchmark(
     suite = scaled(SUITES[suite_name], scale)
     for entry in suite.entries:  # a bad --set fails here, before any work
         entry_config(suite, entry, seeds[0] if seeds else 0)
+    check_evaluation_seeds(suite, seeds)
     workers = workers or available_cores()
     out.mkdir(parents=True, exist_ok=True)
     record_suite(out, suite, seeds)
@@ -376,6 +392,20 @@ def episodes_of(suite: Suite, entry: Entry | None) -> int:
     return suite.eval_episodes if main else suite.side_eval_episodes
 
 
+def check_evaluation_seeds(suite: Suite, seeds: Sequence[int]) -> None:
+    """Refuse training seeds or episode counts whose evaluation seeds would overlap."""
+    bad = [s for s in seeds if not 0 <= s < MAX_TRAIN_SEED]
+    if bad:
+        raise ConfigError(f"--seeds {bad[0]}: training seeds must lie in [0, {MAX_TRAIN_SEED:,})")
+    for scenario in suite.scenarios:
+        per_weather = max(1, suite.eval_episodes // len(scenario.weathers))
+        if per_weather > SEEDS_PER_WEATHER or len(scenario.weathers) > WEATHERS_PER_SEED:
+            raise ConfigError(
+                f"--eval-episodes {suite.eval_episodes}: at most {SEEDS_PER_WEATHER:,} episodes "
+                f"per weather, so that no two training seeds share an evaluation route"
+            )
+
+
 def evaluation_files(
     suite: Suite,
     name: str,
@@ -384,15 +414,17 @@ def evaluation_files(
     out: Path,
     env_kwargs: dict[str, Any],
     episodes: int,
+    env_seed: Callable[[int, int], int] = evaluation_seed,
 ) -> list[ResultsFile]:
     """Per scenario and weather of the suite, the results file of one entry and seed:
-    ``episodes`` per scenario, split evenly over its weathers. Every entry drives the same
-    routes, seeds and traffic (episode i of a file is seeded alike for every entry), so an
-    entry with fewer episodes shares the first ones of one with more."""
+    ``episodes`` per scenario, split evenly over its weathers, episode 0 of weather number w
+    on env seed ``env_seed(seed, w)``. Every entry drives the same routes, seeds and traffic
+    (episode i of a file is seeded alike for every entry), so an entry with fewer episodes
+    shares the first ones of one with more."""
     files = []
     for scenario in suite.scenarios:
         per_weather = max(1, episodes // len(scenario.weathers))
-        for weather in scenario.weathers:
+        for w, weather in enumerate(scenario.weathers):
             path = out / "eval" / slug(name) / scenario.name / f"{weather}_seed_{seed}.jsonl"
             kwargs = {**env_kwargs, "town": scenario.town, "weather": weather}
             label = {
@@ -403,7 +435,7 @@ def evaluation_files(
             }
             files.append(
                 ResultsFile(
-                    Setting(TOWN_ENV, freeze(kwargs), recipe, seed),
+                    Setting(TOWN_ENV, freeze(kwargs), recipe, env_seed(seed, w)),
                     per_weather,
                     path,
                     freeze(label),
