@@ -30,6 +30,7 @@ from unrest.pipeline.benchmark import (
 )
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
+from unrest.pipeline.stages import returns as returns_stage
 from unrest.pipeline.tables import EXPERT
 
 
@@ -137,6 +138,39 @@ def test_an_ablation_reuses_the_base_runs_return_ensembles(tmp_path: Path) -> No
         summaries["returns"]
         == fit(base_config, dataset, tmp_path / "base", progress=False)["returns"]
     )
+
+
+def test_a_segmentation_variant_reads_the_base_runs_labels(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    suite = replace(SUITES["smoke"], settings=(
+        "returns.train.steps=10", "policy.train.steps=10", "truncated.train.steps=10",
+        "segmentation.eps_quantile=0.9", "segmentation.horizon=10",
+        "segmentation.min_uncertain=3",
+    ))  # fmt: skip
+    dataset = expert_dataset("unrest/ToyDriving-v0", 6, seed=0, progress=False)
+    base_config = entry_config(suite, next(e for e in ENTRIES if e.name == "UNREST"), 1)
+    fit(base_config, dataset, tmp_path / "base", progress=False)
+    variant = Entry("q", "unrest", "sensitivity", ("segmentation.eps_quantile=0.5",), base="UNREST")
+    config = entry_config(suite, variant, 1)
+    reuse_stages(tmp_path / "base", tmp_path / "variant", base_config, config)
+
+    def no_labelling(*args: Any, **kwargs: Any) -> None:
+        raise AssertionError("the dataset was labelled again")
+
+    monkeypatch.setattr(returns_stage, "label_uncertainty", no_labelling)
+    summaries = fit(config, dataset, tmp_path / "variant", progress=False)
+    assert summaries["uncertainty"]["labels_reused"] is True
+    base, labels = (np.load(tmp_path / r / "uncertainty/labels.npz") for r in ("base", "variant"))
+    np.testing.assert_array_equal(base["u"], labels["u"])
+    assert summaries["uncertainty"]["eps"] < fit(base_config, dataset, tmp_path / "base")[
+        "uncertainty"]["eps"]  # fmt: skip
+    # Labels of other ensembles are not used: the key names the weights.
+    reuse_stages(tmp_path / "base", tmp_path / "other", base_config, config)
+    key = tmp_path / "other" / "uncertainty" / returns_stage.LABEL_KEY
+    key.write_text(key.read_text().replace('"returns_sha256": "', '"returns_sha256": "0'))
+    with pytest.raises(AssertionError, match="labelled again"):
+        fit(config, dataset, tmp_path / "other", progress=False)
 
 
 def test_smoke_suite_writes_every_table(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

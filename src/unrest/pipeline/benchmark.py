@@ -46,6 +46,7 @@ from unrest.evaluation.jobs import PolicyRecipe, Setting, freeze
 from unrest.files import atomic_write_json
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
+from unrest.pipeline.stages.returns import LABEL_KEY
 from unrest.pipeline.tables import EXPERT, write_tables
 from unrest.runs import STAGES, is_finished, stage_config
 from unrest.threads import available_cores
@@ -290,7 +291,9 @@ def entry_config(suite: Suite, entry: Entry, seed: int) -> FitConfig:
 
 
 def reuse_stages(base_run: Path, run: Path, base: FitConfig, config: FitConfig) -> None:
-    """Copy the base run's finished stages whose configuration this run shares."""
+    """Copy the base run's finished stages whose configuration this run shares, and the base's
+    u_t labels where only the segmentation differs (the uncertainty stage uses them only
+    beside the ensembles they came from: ``unrest.pipeline.stages.returns.LABEL_KEY``)."""
     for stage in STAGES[config.method]:
         src = base_run / stage
         if (run / stage).exists() or not is_finished(base_run, stage):
@@ -298,6 +301,10 @@ def reuse_stages(base_run: Path, run: Path, base: FitConfig, config: FitConfig) 
         # A stage's configuration covers the stages it depends on, so equality is enough.
         if stage_config(base, stage) == stage_config(config, stage):
             shutil.copytree(src, run / stage)
+        elif stage == "uncertainty" and (src / LABEL_KEY).is_file():
+            (run / stage).mkdir(parents=True)
+            for name in ("labels.npz", LABEL_KEY):
+                shutil.copy2(src / name, run / stage / name)
 
 
 def run_benchmark(

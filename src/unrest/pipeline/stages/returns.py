@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from dataclasses import asdict, replace
@@ -12,6 +13,7 @@ import torch
 
 from unrest.engine.checkpoint import save_model
 from unrest.engine.trainer import clear_checkpoints, train
+from unrest.files import atomic_write_json, read_json
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.pipeline.batches import (
     random_windows,
@@ -20,10 +22,11 @@ from unrest.pipeline.batches import (
 )
 from unrest.pipeline.stages.context import FitContext, model_extra
 from unrest.runs import (
+    load_npz,
     load_return_model,
     save_npz,
 )
-from unrest.uncertainty.estimate import label_uncertainty, resolve_threshold
+from unrest.uncertainty.estimate import UncertaintyLabels, label_uncertainty, resolve_threshold
 from unrest.uncertainty.segment import (
     segment_dataset,
 )
@@ -112,15 +115,50 @@ def stage_returns(ctx: FitContext) -> dict[str, Any]:
 # Stage 2: uncertainty and segmentation
 
 
+# u_t depends on the return ensembles' weights, the KL's form and the label context, not on
+# the segmentation. A run that differs from another only in its segmentation (a sensitivity
+# point, the fixed-horizon variant) is given the other's labels.npz and LABEL_KEY
+# (``unrest.pipeline.benchmark.reuse_stages``) and reads u_t from it instead of labelling the
+# dataset again (about 150 s of CPU for 233k steps at tiny). The key names the ensembles by
+# the SHA-256 of their weights, so copied labels are used only beside those very weights.
+LABEL_KEY = "labels_key.json"
+LABEL_ARRAYS = ("u", "mean_a", "var_a", "mean_s", "var_s")
+
+
+def label_key(ctx: FitContext) -> dict[str, Any]:
+    weights = hashlib.sha256()
+    for name in ("model_a", "model_s"):
+        weights.update((ctx.stage_dir("returns") / f"{name}.safetensors").read_bytes())
+    cfg, seg = ctx.config.returns, ctx.config.segmentation
+    return {"returns_sha256": weights.hexdigest(), "kl": seg.kl, "label_context": cfg.label_context}
+
+
+def reusable_labels(ctx: FitContext) -> UncertaintyLabels | None:
+    """The labels left in the stage's directory for these very ensembles, else None."""
+    directory = ctx.stage_dir("uncertainty")
+    if not (directory / LABEL_KEY).is_file() or not (directory / "labels.npz").is_file():
+        return None
+    if read_json(directory / LABEL_KEY) != label_key(ctx):
+        return None
+    arrays = load_npz(directory / "labels.npz")
+    if any(arrays[k].shape != (ctx.packed.n_steps,) for k in LABEL_ARRAYS):
+        return None
+    return UncertaintyLabels(**{k: arrays[k] for k in LABEL_ARRAYS})
+
+
 def stage_uncertainty(ctx: FitContext) -> dict[str, Any]:
     cfg, seg = ctx.config.returns, ctx.config.segmentation
     directory = ctx.stage_dir("uncertainty")
-    model_a = load_return_model(ctx.stage_dir("returns"), "model_a", ctx.device)
-    model_s = load_return_model(ctx.stage_dir("returns"), "model_s", ctx.device)
+    labels = reusable_labels(ctx)
+    reused = labels is not None
     t0 = time.perf_counter()
-    labels = label_uncertainty(
-        model_a, model_s, ctx.packed, context=cfg.label_context, kl=seg.kl, progress=ctx.progress
-    )
+    if labels is None:
+        model_a = load_return_model(ctx.stage_dir("returns"), "model_a", ctx.device)
+        model_s = load_return_model(ctx.stage_dir("returns"), "model_s", ctx.device)
+        labels = label_uncertainty(
+            model_a, model_s, ctx.packed, context=cfg.label_context, kl=seg.kl,
+            progress=ctx.progress,
+        )  # fmt: skip
     seconds = time.perf_counter() - t0
     if not np.all(np.isfinite(labels.u)):
         raise FloatingPointError("u_t is not finite for some steps; the return models diverged")
@@ -143,14 +181,17 @@ def stage_uncertainty(ctx: FitContext) -> dict[str, Any]:
         **segmentation,
     }
     save_npz(directory / "labels.npz", arrays)
+    atomic_write_json(directory / LABEL_KEY, label_key(ctx))
     share = float(segmentation["in_uncertain_part"].mean())
-    summary = {
+    summary: dict[str, Any] = {
         "eps": eps,
         "u_quantiles": {str(q): float(np.quantile(u, q)) for q in (0.5, 0.9, 0.95, 0.99)},
         "share_uncertain_steps": float(segmentation["uncertain_step"].mean()),
         "share_in_uncertain_parts": share,
-        "timesteps_per_second": ctx.packed.n_steps / max(seconds, 1e-9),
+        "labels_reused": reused,
     }
+    if not reused:
+        summary["timesteps_per_second"] = ctx.packed.n_steps / max(seconds, 1e-9)
     if seg.mode == "uncertainty" and not 0.01 <= share <= 0.5:
         summary["warning"] = (
             f"{100 * share:.2g}% of steps are in uncertain parts (eps = {eps:.3g}); outside "
