@@ -116,13 +116,18 @@ def test_a_bad_setting_fails_before_anything_is_written(tmp_path: Path) -> None:
     assert not (tmp_path / "out").exists()
 
 
-def test_an_ablation_reuses_the_base_runs_return_ensembles(tmp_path: Path) -> None:
+def toy_suite_and_data() -> tuple[Any, Any]:
+    """The smoke suite at 10 steps a model, with 6 toy-junction episodes to fit on."""
     suite = replace(SUITES["smoke"], settings=(
         "returns.train.steps=10", "policy.train.steps=10", "truncated.train.steps=10",
         "segmentation.eps_quantile=0.9", "segmentation.horizon=10",
         "segmentation.min_uncertain=3",
     ))  # fmt: skip
-    dataset = expert_dataset("unrest/ToyDriving-v0", 6, seed=0, progress=False)
+    return suite, expert_dataset("unrest/ToyDriving-v0", 6, seed=0, progress=False)
+
+
+def test_an_ablation_reuses_the_base_runs_return_ensembles(tmp_path: Path) -> None:
+    suite, dataset = toy_suite_and_data()
     base_entry = next(e for e in ENTRIES if e.name == "UNREST")
     variant = Entry(
         "no global", "unrest", "ablation", ("policy.use_global_return=false",), base="UNREST"
@@ -143,12 +148,7 @@ def test_an_ablation_reuses_the_base_runs_return_ensembles(tmp_path: Path) -> No
 def test_a_segmentation_variant_reads_the_base_runs_labels(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    suite = replace(SUITES["smoke"], settings=(
-        "returns.train.steps=10", "policy.train.steps=10", "truncated.train.steps=10",
-        "segmentation.eps_quantile=0.9", "segmentation.horizon=10",
-        "segmentation.min_uncertain=3",
-    ))  # fmt: skip
-    dataset = expert_dataset("unrest/ToyDriving-v0", 6, seed=0, progress=False)
+    suite, dataset = toy_suite_and_data()
     base_config = entry_config(suite, next(e for e in ENTRIES if e.name == "UNREST"), 1)
     fit(base_config, dataset, tmp_path / "base", progress=False)
     variant = Entry("q", "unrest", "sensitivity", ("segmentation.eps_quantile=0.5",), base="UNREST")
