@@ -39,20 +39,14 @@ METRICS = (
 PAIRED_METRICS = ("driving_score", "success")
 
 
-def per_seed_means(rows: list[dict[str, Any]], entry: str, scenario: str, key: str) -> np.ndarray:
-    seeds: dict[int, list[float]] = {}
-    for r in rows:
-        if r.get("entry") == entry and r.get("scenario") == scenario and not r.get("failed"):
-            value = r.get(key)
-            if isinstance(value, int | float):
-                seeds.setdefault(int(r["train_seed"]), []).append(float(value))
-    scale = 100.0 if key == "success" else 1.0  # percentages, as the paper's tables
-    return np.array([np.mean(v) * scale for v in seeds.values()])
-
-
 def scores(rows: list[dict[str, Any]], entry: str, scenario: str, key: str) -> Any:
     scale = 100.0 if key == "success" else 1.0  # percentages, as the paper's tables
     return episode_scores(rows, key, scale, entry=entry, scenario=scenario)
+
+
+def per_seed_means(rows: list[dict[str, Any]], entry: str, scenario: str, key: str) -> np.ndarray:
+    by_seed = scores(rows, entry, scenario, key)
+    return np.array([np.mean(list(episodes.values())) for episodes in by_seed.values()])
 
 
 def markdown_table(suite: Suite, rows: list[dict[str, Any]], names: Sequence[str]) -> str:

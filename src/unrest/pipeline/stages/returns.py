@@ -133,12 +133,12 @@ def label_key(ctx: FitContext) -> dict[str, Any]:
     return {"returns_sha256": weights.hexdigest(), "kl": seg.kl, "label_context": cfg.label_context}
 
 
-def reusable_labels(ctx: FitContext) -> UncertaintyLabels | None:
-    """The labels left in the stage's directory for these very ensembles, else None."""
+def reusable_labels(ctx: FitContext, key: dict[str, Any]) -> UncertaintyLabels | None:
+    """The labels left in the stage's directory for the ensembles of ``key``, else None."""
     directory = ctx.stage_dir("uncertainty")
     if not (directory / LABEL_KEY).is_file() or not (directory / "labels.npz").is_file():
         return None
-    if read_json(directory / LABEL_KEY) != label_key(ctx):
+    if read_json(directory / LABEL_KEY) != key:
         return None
     arrays = load_npz(directory / "labels.npz")
     if any(arrays[k].shape != (ctx.packed.n_steps,) for k in LABEL_ARRAYS):
@@ -149,7 +149,8 @@ def reusable_labels(ctx: FitContext) -> UncertaintyLabels | None:
 def stage_uncertainty(ctx: FitContext) -> dict[str, Any]:
     cfg, seg = ctx.config.returns, ctx.config.segmentation
     directory = ctx.stage_dir("uncertainty")
-    labels = reusable_labels(ctx)
+    key = label_key(ctx)
+    labels = reusable_labels(ctx, key)
     reused = labels is not None
     t0 = time.perf_counter()
     if labels is None:
@@ -181,7 +182,7 @@ def stage_uncertainty(ctx: FitContext) -> dict[str, Any]:
         **segmentation,
     }
     save_npz(directory / "labels.npz", arrays)
-    atomic_write_json(directory / LABEL_KEY, label_key(ctx))
+    atomic_write_json(directory / LABEL_KEY, key)
     share = float(segmentation["in_uncertain_part"].mean())
     summary: dict[str, Any] = {
         "eps": eps,
