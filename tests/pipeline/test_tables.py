@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -24,6 +25,7 @@ def test_tables_report_the_mean_and_its_bootstrap_interval_over_seeds_and_episod
 ) -> None:
     suite = replace(SUITES["smoke"], scenarios=SUITES["smoke"].scenarios[:1])
     rows = rows_for("UNREST", {1: [80.0, 40.0], 2: [100.0, 100.0]}) + rows_for(EXPERT, {1: [90.0]})
+    rows += rows_for("w/o ensemble", {1: [10.0]})
     rows.append({"entry": "UNREST", "scenario": "train_town", "train_seed": 2, "failed": True})
     text = markdown_table(suite, rows, ["UNREST", EXPERT, "DT"])
     unrest_line = next(line for line in text.splitlines() if line.startswith("| UNREST"))
@@ -48,7 +50,15 @@ def test_tables_report_the_mean_and_its_bootstrap_interval_over_seeds_and_episod
         "std": 20.0,
         "n": 2,
     } in sensitivity
-    assert (tmp_path / "all_episodes.csv").read_text().count("\n") == len(rows) + 1
+    with (tmp_path / "all_episodes.csv").open(newline="") as f:
+        written = list(csv.DictReader(f))
+    assert len(written) == len(rows)
+    # Each row names its entry's table, which the report's profiles group by.
+    assert {r["entry"]: r["table"] for r in written} == {
+        "UNREST": "main",
+        EXPERT: "main",
+        "w/o ensemble": "ablation",
+    }
 
 
 def test_the_paired_tables_pair_episodes_and_cover_every_other_entry(tmp_path: Path) -> None:

@@ -15,6 +15,9 @@
 * :func:`plot_sensitivity` - a metric (the driving score) against H and eps (Fig. 10), read
   from the results table whose format :func:`read_sensitivity` documents;
 * :func:`plot_diagnostics` - the sections of ``unrest diagnose``, where a run holds them.
+* :func:`plot_performance_profiles` - per table of a benchmark's ``all_episodes.csv``, the
+  share of episodes above each driving score, with bands (``performance_profiles.png`` for
+  Table 1, ``performance_profiles_TABLE.png`` for the others).
 
 Every figure function is importable from here as well as from its family's module.
 """
@@ -54,7 +57,11 @@ from unrest.evaluation.figures.dataset import (
     u_distribution_figure,
 )
 from unrest.evaluation.figures.diagnostics import plot_diagnostics
-from unrest.evaluation.figures.profiles import plot_performance_profiles, read_episode_rows
+from unrest.evaluation.figures.profiles import (
+    plot_performance_profiles,
+    profile_groups,
+    read_episode_rows,
+)
 from unrest.evaluation.figures.rollouts import (
     RolloutTrace,
     choose_frame_steps,
@@ -360,12 +367,13 @@ def build_report(
     episodes_csv = directory / "all_episodes.csv"
     if episodes_csv.is_file():
         episode_rows = read_episode_rows(episodes_csv)
-        entries = list(dict.fromkeys(str(r["entry"]) for r in episode_rows if "entry" in r))
-        attempt(
-            "performance_profiles",
-            "performance_profiles.png",
-            functools.partial(plot_performance_profiles, episode_rows, entries),
-        )
+        for table, entries in profile_groups(episode_rows).items():
+            name = "performance_profiles" + ("" if table == "main" else f"_{table}")
+            attempt(
+                name,
+                f"{name}.png",
+                functools.partial(plot_performance_profiles, episode_rows, entries),
+            )
     elif not (directory / "run.json").is_file():
         notes.append(
             "performance_profiles.png: skipped, no all_episodes.csv here (`unrest benchmark` "

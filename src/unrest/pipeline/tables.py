@@ -168,6 +168,9 @@ def write_tables(
     tables["endings"] = endings_table(suite, rows, [e.name for e in suite.entries] + [EXPERT])
     for name, text in tables.items():
         atomic_write_bytes(out / f"table_{name}.md", text.encode())
+    # Each row names its entry's table, which the report's performance profiles group by.
+    table_of = {e.name: e.table for e in suite.entries} | {EXPERT: "main"}
+    rows = [{**r, "table": table_of.get(str(r.get("entry")), "main")} for r in rows]
     keys = sorted({k for r in rows for k, v in r.items() if not isinstance(v, dict | list)})
     buffer = io.StringIO()
     writer = csv.DictWriter(buffer, fieldnames=keys, extrasaction="ignore")

@@ -1,7 +1,10 @@
 """Performance profiles (Agarwal et al. 2021, https://arxiv.org/abs/2108.13264): for every
 threshold tau, the share of (seed, episode) runs of a method whose driving score exceeds tau,
 with a 95% stratified bootstrap band (rliable), one panel per scenario. A profile that lies
-above another everywhere dominates it; crossings say where one method's episodes fail."""
+above another everywhere dominates it; crossings say where one method's episodes fail.
+
+A benchmark's rows name the table each entry belongs to (``table``): ``profile_groups`` cuts
+them into one figure per table, so that no panel holds twenty curves."""
 
 from __future__ import annotations
 
@@ -35,6 +38,23 @@ def read_episode_rows(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
+def profile_groups(rows: list[dict[str, Any]], reference: str = "UNREST") -> dict[str, list[str]]:
+    """Table name -> the entries of its figure, in the rows' order: Table 1's ("main", the
+    autopilot included), and each other table's with ``reference`` first, as the tables show
+    them. Rows without a ``table`` column make one group, "main", of every entry."""
+    groups: dict[str, list[str]] = {}
+    for r in rows:
+        if "entry" in r:
+            members = groups.setdefault(str(r.get("table", "main")), [])
+            if str(r["entry"]) not in members:
+                members.append(str(r["entry"]))
+    has_reference = reference in groups.get("main", [])
+    for table, members in groups.items():
+        if table != "main" and has_reference:
+            members.insert(0, reference)
+    return groups
+
+
 def plot_performance_profiles(
     rows: list[dict[str, Any]],
     entries: Sequence[str],
@@ -49,10 +69,16 @@ def plot_performance_profiles(
     scenarios = sorted({str(r["scenario"]) for r in rows if "scenario" in r})
     taus = np.linspace(0.0, 100.0, 41) if taus is None else taus
     fig, axes = plt.subplots(
-        1, max(len(scenarios), 1), figsize=(5.5 * max(len(scenarios), 1), 4), squeeze=False,
+        1, max(len(scenarios), 1), figsize=(5.5 * max(len(scenarios), 1) + 2.5, 4), squeeze=False,
         dpi=DPI, layout="constrained",
     )  # fmt: skip
     numbers: dict[str, Any] = {"taus": taus.tolist()}
+    # Distinct colours for up to 20 methods; past 10, every other one dashed as well.
+    palette = plt.get_cmap("tab10" if len(entries) <= 10 else "tab20")
+    colors = {name: palette(k % palette.N) for k, name in enumerate(entries)}
+    styles = {
+        name: "dashed" if len(entries) > 10 and k % 2 else "solid" for k, name in enumerate(entries)
+    }
     for ax, scenario in zip(axes[0], scenarios, strict=False):
         scores = {}
         for name in entries:
@@ -66,13 +92,16 @@ def plot_performance_profiles(
                 scores, taus, reps=REPS, confidence_interval_size=LEVEL
             )
         plot_utils.plot_performance_profiles(
-            profiles, taus, performance_profile_cis=cis, ax=ax, xlabel=f"{key} threshold tau",
-            ylabel="share of runs with score > tau",
+            profiles, taus, performance_profile_cis=cis, ax=ax, colors=colors,
+            linestyles=styles, xlabel=f"{key} threshold tau",
+            ylabel="share of runs with score > tau", labelsize="medium", ticklabelsize="small",
         )  # fmt: skip
         ax.set_title(scenario)
-        # One handle per method: rliable draws a line (with its label) and a band per method.
-        lines = [line for line in ax.get_lines() if line.get_label() in scores]
-        ax.legend(lines, [line.get_label() for line in lines], fontsize=8)
         numbers[scenario] = {name: np.asarray(p).tolist() for name, p in profiles.items()}
+    # One legend beside the panels (inside one, a dozen labels cover the curves); one handle per
+    # method: rliable draws a line (with its label) and a band per method.
+    handles = {line.get_label(): line for ax in axes[0] for line in ax.get_lines()}
+    shown = [name for name in entries if name in handles]
+    fig.legend([handles[n] for n in shown], shown, loc="outside right upper", fontsize=8)
     save(fig, path)
     return numbers
