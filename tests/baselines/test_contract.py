@@ -3,22 +3,24 @@
 
 from __future__ import annotations
 
+import dataclasses
+import typing
+
 import pytest
 
 from unrest.baselines import BASELINE_CONFIGS
-from unrest.config import (
-    ActConfig,
-    DocConfig,
-    EsperConfig,
-    SpltConfig,
-    TtConfig,
-    field_help,
-    from_dict,
-    to_dict,
-)
+from unrest.config import FitConfig, Method, field_help, from_dict, to_dict
 
-CONFIGS = {**BASELINE_CONFIGS, "esper": EsperConfig, "act": ActConfig, "doc": DocConfig,
-           "splt": SpltConfig, "tt": TtConfig}  # fmt: skip
+# Every method with a config section of its own in FitConfig (unrest, dt and bc share the
+# stages' sections), so that a new baseline joins the contract by joining the config.
+SECTIONS = {f.name for f in dataclasses.fields(FitConfig)}
+HINTS = typing.get_type_hints(FitConfig)
+CONFIGS = {m: HINTS[m] for m in typing.get_args(Method) if m in SECTIONS}
+
+
+def test_every_baseline_has_a_config_section() -> None:
+    assert set(CONFIGS) == set(typing.get_args(Method)) - {"unrest", "dt", "bc"}
+    assert all(CONFIGS[m] is cls for m, cls in BASELINE_CONFIGS.items())
 
 
 @pytest.mark.parametrize("method", sorted(CONFIGS))
