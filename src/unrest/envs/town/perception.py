@@ -33,6 +33,8 @@ CONTEXT_RANGE = 55.0  # m around the ego within which it perceives agents (> D_M
 OBS_DEFAULTS = tuple(f[2] for f in OBS_FIELDS)
 PEDESTRIAN_SIZE = 0.5  # m, side of a pedestrian's square box
 STOP_SIGNAL_STATES = frozenset("rRuyY")  # observed as "red light ahead": the ego must stop
+# Route points from the ego's nearest one to each observed waypoint.
+WAYPOINT_STEPS = tuple(round((k + 1) * WAYPOINT_SPACING / SPACING) for k in range(N_WAYPOINTS))
 
 
 @dataclass(slots=True)
@@ -69,9 +71,15 @@ class Trip:
     route: Route
     profile: tuple[float, ...]  # m/s per route point: ``rules.speed_profile``
     route_xy: np.ndarray = field(init=False, repr=False)  # (2, n) route points, vectorised
+    # cos and sin of each route point's heading, computed once per trip instead of for every
+    # agent at every step (the same math.cos / math.sin, so the same floats).
+    route_cos: tuple[float, ...] = field(init=False, repr=False)
+    route_sin: tuple[float, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "route_xy", np.asarray([self.route.xs, self.route.ys]))
+        object.__setattr__(self, "route_cos", tuple(math.cos(h) for h in self.route.headings))
+        object.__setattr__(self, "route_sin", tuple(math.sin(h) for h in self.route.headings))
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,11 +140,11 @@ def perceive(
         d = (route.xs[i] - ego.x) ** 2 + (route.ys[i] - ego.y) ** 2
         if d < best_d:
             best, best_d = i, d
-    h = route.headings[best]
+    h, cos_h, sin_h = route.headings[best], trip.route_cos[best], trip.route_sin[best]
     dx, dy = ego.x - route.xs[best], ego.y - route.ys[best]
-    along = dx * math.cos(h) + dy * math.sin(h)
+    along = dx * cos_h + dy * sin_h
     s = min(route.length, max(0.0, best * SPACING + along))
-    lateral = -dx * math.sin(h) + dy * math.cos(h)
+    lateral = -dx * sin_h + dy * cos_h
     heading_error = wrap_angle(h - ego.yaw)
     leader, leader_gap, pedestrian, pedestrian_gap = _in_path(
         trip, vehicles + pedestrians, best, s, lateral, heading_error
@@ -203,21 +211,29 @@ def _in_path(
     nearest = np.argmin(d2, axis=1) + lo
     last = len(route.xs) - 1
     ego_front = s + 0.5 * c.length
+    ego_centre = ego_front - 0.5 * c.length  # not s: the same float as before the hoisting
     # The ego's half-extent across the route grows with its heading error (in turns).
     he = heading_error
     ego_across = 0.5 * (c.length * abs(math.sin(he)) + c.width * abs(math.cos(he)))
+    xs, ys, headings, cos_h, sin_h = (
+        route.xs,
+        route.ys,
+        route.headings,
+        trip.route_cos,
+        trip.route_sin,
+    )
     for a, i in zip(agents, nearest.tolist(), strict=True):
-        h = route.headings[i]
-        dx, dy = a.x - route.xs[i], a.y - route.ys[i]
-        a.s = i * SPACING + dx * math.cos(h) + dy * math.sin(h)
-        a.lateral = -dx * math.sin(h) + dy * math.cos(h)
-        rel = a.yaw - h
-        ext_along = 0.5 * (a.length * abs(math.cos(rel)) + a.width * abs(math.sin(rel)))
-        ext_across = 0.5 * (a.length * abs(math.sin(rel)) + a.width * abs(math.cos(rel)))
-        if a.s - ext_along <= ego_front - 0.5 * c.length or i == lo or (i == hi - 1 < last):
+        dx, dy = a.x - xs[i], a.y - ys[i]
+        a_s = a.s = i * SPACING + dx * cos_h[i] + dy * sin_h[i]
+        a_lateral = a.lateral = -dx * sin_h[i] + dy * cos_h[i]
+        rel = a.yaw - headings[i]
+        cos_rel, sin_rel = abs(math.cos(rel)), abs(math.sin(rel))
+        ext_along = 0.5 * (a.length * cos_rel + a.width * sin_rel)
+        if a_s - ext_along <= ego_centre or i == lo or (i == hi - 1 < last):
             continue  # behind the ego's centre, or beyond the projected window
-        gap = a.s - ext_along - ego_front
-        offset = abs(a.lateral - lateral)
+        ext_across = 0.5 * (a.length * sin_rel + a.width * cos_rel)
+        gap = a_s - ext_along - ego_front
+        offset = abs(a_lateral - lateral)
         if a.length == PEDESTRIAN_SIZE:
             if offset < ego_across + 0.7 + ext_across and gap < pedestrian_gap:
                 pedestrian, pedestrian_gap = a, max(0.0, gap)
@@ -276,8 +292,8 @@ def observe(p: Perception, rng: np.random.Generator) -> np.ndarray:
     obs[15] = p.heading_error
     obs[16] = p.lateral
     last = len(route.xs) - 1
-    for k in range(N_WAYPOINTS):
-        i = min(last, p.index + round((k + 1) * WAYPOINT_SPACING / SPACING))
+    for k, ahead in enumerate(WAYPOINT_STEPS):
+        i = min(last, p.index + ahead)
         dx, dy = route.xs[i] - st.x, route.ys[i] - st.y
         obs[17 + 2 * k] = dx * c + dy * s
         obs[18 + 2 * k] = -dx * s + dy * c
