@@ -47,6 +47,39 @@ def test_mild_reproduces_the_released_town(make_env, town, weather, seed, ret, d
     assert hashlib.sha256(observations.tobytes()).hexdigest() == digest
 
 
+# Recorded from the code of the committed paper run (results/paper, commit 2e29d31): the
+# autopilot on the first evaluation route of seed 2022 per scenario, up to 400 steps (the
+# training town's episode ends in a collision at step 283). A change meant to keep every draw
+# (a speed-up) must keep these.
+STOCHASTIC_REFERENCE = [
+    (
+        "irregular",
+        "WetNoon",
+        283,
+        241.69178688027318,
+        "40cbfe386a60ee3f70f5d25940901ded338de5258e4f4181be80093f64efc105",
+    ),
+    (
+        "suburb",
+        "SoftRainSunset",
+        400,
+        300.71877437724197,
+        "7c4b5c6e16141dd073ecdd33c805addad450a2d9d4106a1c4c3823c352872c8f",
+    ),
+]
+
+
+@pytest.mark.parametrize(("town", "weather", "steps", "ret", "digest"), STOCHASTIC_REFERENCE)
+def test_stochastic_reproduces_the_committed_run(
+    make_env, town, weather, steps, ret, digest
+) -> None:
+    env = make_env(town=town, weather=weather)
+    observations, rewards = expert_rollout(env, 30_220_000, 400)  # evaluation_seed(2022, 0)
+    assert len(rewards) == steps
+    assert sum(rewards) == ret
+    assert hashlib.sha256(observations.tobytes()).hexdigest() == digest
+
+
 def test_unknown_traffic_and_bad_seeds_are_refused(make_env) -> None:
     with pytest.raises(ValueError, match="unknown traffic 'wild'; choices: stochastic, mild"):
         TownEnv(traffic="wild")
