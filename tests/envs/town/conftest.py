@@ -77,12 +77,12 @@ def make_env() -> Iterator:
 
 
 def expert_rollout(
-    env: TownEnv, seed: int, steps: int, **options: int
+    env: TownEnv, seed: int, steps: int, expert_seed: int | None = None, **options: int
 ) -> tuple[np.ndarray, list[float]]:
-    """The autopilot of ``seed`` driving ``env`` (reset with ``seed`` and ``options``) for up to
-    ``steps`` steps: the observations [T + 1, 37] and the rewards."""
+    """The autopilot of ``expert_seed`` (default: ``seed``) driving ``env`` (reset with ``seed``
+    and ``options``) for up to ``steps`` steps: the observations [T + 1, 37] and the rewards."""
     obs, _ = env.reset(seed=seed, options=options or None)
-    expert = make_expert(env, seed)
+    expert = make_expert(env, seed if expert_seed is None else expert_seed)
     observations, rewards = [obs], []
     for _ in range(steps):
         obs, r, terminated, truncated, _ = env.step(expert.act(obs))

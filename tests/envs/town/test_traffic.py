@@ -17,6 +17,8 @@ from tests.envs.town.conftest import (
     straight_route,
 )
 from unrest.envs.town.env import TownEnv
+from unrest.evaluation.evaluate import EXPERT_SEED_OFFSET
+from unrest.pipeline.benchmark import evaluation_seed
 
 # Recorded from main before the stochastic town existed (commit 253f678): 400 autopilot steps,
 # expert seeded as the env. The sha256 is of the stacked float32 observations.
@@ -47,37 +49,23 @@ def test_mild_reproduces_the_released_town(make_env, town, weather, seed, ret, d
     assert hashlib.sha256(observations.tobytes()).hexdigest() == digest
 
 
-# Recorded from the code of the committed paper run (results/paper, commit 2e29d31): the
-# autopilot on the first evaluation route of seed 2022 per scenario, up to 400 steps (the
-# training town's episode ends in a collision at step 283). A change meant to keep every draw
-# (a speed-up) must keep these.
+# The committed paper run's first evaluation episode of seed 2022 per scenario, as
+# results/paper/eval/expert_autopilot/*/{WetNoon,SoftRainSunset}_seed_2022.jsonl hold it
+# (env seed evaluation_seed(2022, 0), the autopilot seeded as the benchmark seeds it): a
+# change meant to keep every draw (a speed-up) must keep the committed results.
 STOCHASTIC_REFERENCE = [
-    (
-        "irregular",
-        "WetNoon",
-        283,
-        241.69178688027318,
-        "40cbfe386a60ee3f70f5d25940901ded338de5258e4f4181be80093f64efc105",
-    ),
-    (
-        "suburb",
-        "SoftRainSunset",
-        400,
-        300.71877437724197,
-        "7c4b5c6e16141dd073ecdd33c805addad450a2d9d4106a1c4c3823c352872c8f",
-    ),
+    ("irregular", "WetNoon", 283, 241.12733969613697),  # ends in a collision others caused
+    ("suburb", "SoftRainSunset", 451, 297.6014584955817),
 ]
 
 
-@pytest.mark.parametrize(("town", "weather", "steps", "ret", "digest"), STOCHASTIC_REFERENCE)
-def test_stochastic_reproduces_the_committed_run(
-    make_env, town, weather, steps, ret, digest
-) -> None:
+@pytest.mark.parametrize(("town", "weather", "steps", "ret"), STOCHASTIC_REFERENCE)
+def test_stochastic_reproduces_the_committed_run(make_env, town, weather, steps, ret) -> None:
+    seed = evaluation_seed(2022, 0)
     env = make_env(town=town, weather=weather)
-    observations, rewards = expert_rollout(env, 30_220_000, 400)  # evaluation_seed(2022, 0)
+    _, rewards = expert_rollout(env, seed, 2000, expert_seed=seed + EXPERT_SEED_OFFSET)
     assert len(rewards) == steps
     assert sum(rewards) == ret
-    assert hashlib.sha256(observations.tobytes()).hexdigest() == digest
 
 
 def test_unknown_traffic_and_bad_seeds_are_refused(make_env) -> None:

@@ -45,7 +45,7 @@ def profile_groups(rows: list[dict[str, Any]], reference: str = "UNREST") -> dic
     groups: dict[str, list[str]] = {}
     for r in rows:
         if "entry" in r:
-            members = groups.setdefault(str(r.get("table", "main")), [])
+            members = groups.setdefault(str(r.get("table") or "main"), [])
             if str(r["entry"]) not in members:
                 members.append(str(r["entry"]))
     has_reference = reference in groups.get("main", [])
