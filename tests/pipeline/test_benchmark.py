@@ -20,6 +20,7 @@ from unrest.pipeline.benchmark import (
     TOWN_SETTINGS,
     Entry,
     Scale,
+    check_evaluation_seeds,
     entry_config,
     episodes_of,
     evaluation_files,
@@ -93,6 +94,14 @@ def test_seeds_or_episodes_that_would_share_routes_are_refused(tmp_path: Path) -
         with pytest.raises(ConfigError, match=r"seeds|eval-episodes"):
             run_benchmark("smoke", seeds, tmp_path / "out", scale=scale)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_scenario_with_more_weathers_than_a_seed_has_room_for_is_refused() -> None:
+    smoke = SUITES["smoke"]
+    wide = replace(smoke.scenarios[0], weathers=smoke.scenarios[0].weathers * 6)
+    assert len(wide.weathers) > 10
+    with pytest.raises(ConfigError, match=f"scenario {wide.name}: at most 10 weathers"):
+        check_evaluation_seeds(replace(smoke, scenarios=(wide,)), [1])
 
 
 def test_a_results_directory_refuses_another_scale_and_keeps_its_seeds(tmp_path: Path) -> None:

@@ -405,8 +405,13 @@ def check_evaluation_seeds(suite: Suite, seeds: Sequence[int]) -> None:
     if bad:
         raise ConfigError(f"--seeds {bad[0]}: training seeds must lie in [0, {MAX_TRAIN_SEED:,})")
     for scenario in suite.scenarios:
+        if len(scenario.weathers) > WEATHERS_PER_SEED:
+            raise ConfigError(
+                f"scenario {scenario.name}: at most {WEATHERS_PER_SEED} weathers, so that no two "
+                f"training seeds share an evaluation route"
+            )
         per_weather = max(1, suite.eval_episodes // len(scenario.weathers))
-        if per_weather > SEEDS_PER_WEATHER or len(scenario.weathers) > WEATHERS_PER_SEED:
+        if per_weather > SEEDS_PER_WEATHER:
             raise ConfigError(
                 f"--eval-episodes {suite.eval_episodes}: at most {SEEDS_PER_WEATHER:,} episodes "
                 f"per weather, so that no two training seeds share an evaluation route"
