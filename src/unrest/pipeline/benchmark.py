@@ -399,6 +399,11 @@ def episodes_of(suite: Suite, entry: Entry | None) -> int:
     return suite.eval_episodes if main else suite.side_eval_episodes
 
 
+def per_weather(episodes: int, scenario: Scenario) -> int:
+    """Episodes of each weather's file when a scenario gets ``episodes`` (at least one)."""
+    return max(1, episodes // len(scenario.weathers))
+
+
 def check_evaluation_seeds(suite: Suite, seeds: Sequence[int]) -> None:
     """Refuse training seeds or episode counts whose evaluation seeds would overlap."""
     bad = [s for s in seeds if not 0 <= s < MAX_TRAIN_SEED]
@@ -410,8 +415,7 @@ def check_evaluation_seeds(suite: Suite, seeds: Sequence[int]) -> None:
                 f"scenario {scenario.name}: at most {WEATHERS_PER_SEED} weathers, so that no two "
                 f"training seeds share an evaluation route"
             )
-        per_weather = max(1, suite.eval_episodes // len(scenario.weathers))
-        if per_weather > SEEDS_PER_WEATHER:
+        if per_weather(suite.eval_episodes, scenario) > SEEDS_PER_WEATHER:
             raise ConfigError(
                 f"--eval-episodes {suite.eval_episodes}: at most {SEEDS_PER_WEATHER:,} episodes "
                 f"per weather, so that no two training seeds share an evaluation route"
@@ -435,7 +439,6 @@ def evaluation_files(
     shares the first ones of one with more."""
     files = []
     for scenario in suite.scenarios:
-        per_weather = max(1, episodes // len(scenario.weathers))
         for w, weather in enumerate(scenario.weathers):
             path = out / "eval" / slug(name) / scenario.name / f"{weather}_seed_{seed}.jsonl"
             kwargs = {**env_kwargs, "town": scenario.town, "weather": weather}
@@ -448,7 +451,7 @@ def evaluation_files(
             files.append(
                 ResultsFile(
                     Setting(TOWN_ENV, freeze(kwargs), recipe, env_seed(seed, w)),
-                    per_weather,
+                    per_weather(episodes, scenario),
                     path,
                     freeze(label),
                 )

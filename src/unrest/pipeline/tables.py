@@ -29,6 +29,7 @@ if TYPE_CHECKING:
     from unrest.pipeline.benchmark import Suite
 
 EXPERT = "Expert (autopilot)"
+REFERENCE = "UNREST"  # the entry every paired table subtracts from
 METRICS = (
     ("driving_score", "Driving score"),
     ("success", "Success rate"),
@@ -77,7 +78,7 @@ def paired_table(suite: Suite, rows: list[dict[str, Any]], names: Sequence[str])
         for scenario in suite.scenarios:
             for key in PAIRED_METRICS:
                 diff = paired_matrix(
-                    scores(rows, "UNREST", scenario.name, key),
+                    scores(rows, REFERENCE, scenario.name, key),
                     scores(rows, name, scenario.name, key),
                 )
                 if not diff.size:
@@ -124,7 +125,7 @@ def sensitivity_rows(
 ) -> list[dict[str, Any]]:
     """Rows for the sensitivity figure (``unrest.evaluation.report``, paper Fig. 10);
     ``base_sweep``: the UNREST entry's own value of each swept parameter."""
-    points = [(param, value, "UNREST") for param, value in base_sweep.items()]
+    points = [(param, value, REFERENCE) for param, value in base_sweep.items()]
     points += [(e.sweep[0], e.sweep[1], e.name) for e in suite.entries if e.sweep is not None]
     out = []
     for param, value, name in points:
@@ -159,9 +160,9 @@ def write_tables(
         if table == "main":
             names.append(EXPERT)
         else:
-            names.insert(0, "UNREST")
+            names.insert(0, REFERENCE)
         tables[table] = markdown_table(suite, rows, names)
-    others = [e.name for e in suite.entries if e.table == "main" and e.name != "UNREST"]
+    others = [e.name for e in suite.entries if e.table == "main" and e.name != REFERENCE]
     tables["paired"] = paired_table(suite, rows, [*others, EXPERT])
     side = [e.name for e in suite.entries if e.table != "main"]
     tables["paired_side"] = paired_table(suite, rows, side)
