@@ -69,7 +69,7 @@ class EpisodePolicies:
         rows = np.arange(len(self.envs)) if rows is None else np.asarray(rows)
         for row, env_seed in zip(rows, seeds, strict=True):
             seed = self.policy_seed(int(env_seed))
-            policy = self.make(self.envs[row], seed)
+            policy = self.make(self.envs[int(row)], seed)
             policy.reset(seed=seed)
             self.policies[row] = policy
 
