@@ -1,5 +1,5 @@
 # `make demo` and `make test` do all set-up on a fresh machine (see scripts/bootstrap.sh).
-.PHONY: setup demo test bench
+.PHONY: setup demo test bench lock
 
 setup:
 	@bash scripts/bootstrap.sh
@@ -8,13 +8,24 @@ demo: setup
 	.venv/bin/unrest demo --out runs/demo
 
 test: setup
-	.venv/bin/ruff check src tests benchmarks
-	.venv/bin/ruff format --check src tests benchmarks
+	.venv/bin/python scripts/check_lock.py
+	.venv/bin/ruff check src tests benchmarks scripts/check_lock.py
+	.venv/bin/ruff format --check src tests benchmarks scripts/check_lock.py
 	.venv/bin/mypy
 	@# pytest exits 5 when it collects nothing: say so instead of failing on it.
 	@# One process per core (each test file whole in one of them), at most 4: conftest gives each
-	@# one torch thread, so the processes do not oversubscribe the cores.
+	@# one torch thread, so the processes do not oversubscribe the cores. tests/durations.py
+	@# fails the run when the default tests outgrow their time budget.
 	.venv/bin/pytest -n auto --maxprocesses 4 --dist loadfile || { rc=$$?; [ $$rc -eq 5 ] && echo "pytest collected no tests" || exit $$rc; }
 
 bench: setup
 	.venv/bin/python benchmarks/run_all.py
+
+# Move the lock on purpose: every pin to the newest release pyproject's ranges admit (or only
+# PACKAGES="numpy ruff"), then re-install. Commit requirements/ with a word on why.
+lock: setup
+	.venv/bin/pip-compile --quiet --generate-hashes --all-extras --strip-extras \
+	  --unsafe-package torch --no-emit-find-links --no-emit-index-url \
+	  $(if $(PACKAGES),$(foreach p,$(PACKAGES),--upgrade-package $(p)),--upgrade) \
+	  -o requirements/lock.txt pyproject.toml requirements/torch.txt
+	@bash scripts/bootstrap.sh

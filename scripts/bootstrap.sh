@@ -1,23 +1,30 @@
 #!/usr/bin/env bash
-# Idempotent set-up: a virtual environment in .venv with the package installed editable.
-# Without an NVIDIA GPU, PyTorch comes as the CPU build (torch==2.13.0) so pip does not pull
-# a multi-GB CUDA wheel. Re-running does nothing unless pyproject.toml changed.
+# Idempotent set-up: a virtual environment in .venv holding exactly the versions of the lock
+# (requirements/lock.txt, with hashes; requirements/torch.txt), the package installed editable.
+# Re-running does nothing unless pyproject.toml or the lock changed. requirements/README.md says
+# how the lock is made and moved (`make lock`).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 stamp=.venv/.unrest-installed
-want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+want=$(cat pyproject.toml requirements/lock.txt requirements/torch.txt | sha256sum | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
   exit 0
 fi
-.venv/bin/python -m pip install -q --upgrade pip
-if ! .venv/bin/python -c "import torch" 2>/dev/null; then
-  if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; then
-    .venv/bin/python -m pip install -q torch
-  else
-    .venv/bin/python -m pip install -q torch==2.13.0
-  fi
+# Everything but torch, each file checked against the lock's hashes; --no-deps because the lock
+# is the whole closure (pip itself included).
+.venv/bin/python -m pip install -q --require-hashes --no-deps -r requirements/lock.txt
+# torch apart: one version, two builds. Without an NVIDIA GPU the CPU build (2.13.0+cpu, from
+# the local wheel directory where pip is configured with one); with one, PyPI's CUDA build,
+# whose nvidia-* and triton dependencies its own metadata pins exactly.
+torch_pin=$(grep -E '^torch==' requirements/torch.txt)
+if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi -L >/dev/null 2>&1; then
+  .venv/bin/python -m pip install -q "$torch_pin,!=${torch_pin#torch==}+cpu"
+else
+  .venv/bin/python -m pip install -q "$torch_pin"
 fi
-.venv/bin/python -m pip install -q -e ".[dev,town,ray,faiss]"
+# The package itself, built with the lock's setuptools rather than a fresh download.
+.venv/bin/python -m pip install -q --no-deps --no-build-isolation -e .
+.venv/bin/python scripts/check_lock.py --installed
 echo "$want" > "$stamp"

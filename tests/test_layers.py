@@ -29,6 +29,7 @@ LAYERS: dict[str, int] = {
     "unrest.rollout": 0,  # the Policy / BatchPolicy protocols and the one rollout loop
     "unrest.threads": 0,  # the thread policy: the standard library and torch only
     "unrest.engine": 1,  # training loop, checkpoints, inference guard: no stage
+    "unrest.provenance": 1,  # what made a file: the commit, the lock, the versions
     "unrest.data": 2,
     "unrest.models": 3,
     "unrest.uncertainty": 4,

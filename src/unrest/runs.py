@@ -3,7 +3,8 @@
 ``unrest.pipeline.fit`` writes a run directory through this module; the planner, the report,
 the diagnostics and the evaluation read it through this module. Layout::
 
-    RUN/run.json                 {"config": the FitConfig, "dataset": its name}
+    RUN/run.json                 {"format": RUN_FORMAT, "config": the FitConfig, "dataset"}
+    RUN/provenance.json          what made it: commit, lock hash, versions (one per command)
     RUN/data.json                data_document: obs_dim, action spec, normalisation, returns
     RUN/source.json              the dataset's path and env id (for unrest report)
     RUN/STAGE/config.json        the part of the configuration the stage depends on
@@ -49,6 +50,7 @@ from unrest.files import (
 )
 from unrest.models.decision import DecisionSpec, DecisionTransformer
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
+from unrest.provenance import format_problem, provenance
 from unrest.uncertainty.predictors import predictor_document
 
 T = TypeVar("T")
@@ -71,6 +73,15 @@ STAGES: dict[str, tuple[str, ...]] = {
 GLOBAL_TARGETS = "global_targets.npz"
 """In ``RUN/policy``: [T, 21] quantiles of the one-hot's global return at each timestep."""
 
+
+RUN_FORMAT = 2
+"""The version of this layout, recorded in ``run.json``; a run of another is refused (1: the
+runs from before formats were versioned, with no ``format`` key)."""
+
+PROVENANCE = "provenance.json"
+"""In the run directory: ``unrest.provenance`` of every fitting command that wrote to it, in
+order (a resume from the same commit and lock adds none). Kept out of ``run.json``, so that the
+run's fingerprint does not change when another checkout resumes it."""
 
 SOURCE = "source.json"
 """In the run directory: where its data came from (``write_run_documents``)."""
@@ -157,11 +168,21 @@ def write_run_documents(
     ``unrest report`` uses when given neither. The source is kept apart from ``run.json``,
     so that the run's fingerprint does not change where the data moves."""
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(
-        run_dir / "run.json", _as_json({"config": to_dict(config), "dataset": dataset_name})
-    )
+    run_doc = {"format": RUN_FORMAT, "config": to_dict(config), "dataset": dataset_name}
+    atomic_write_json(run_dir / "run.json", _as_json(run_doc))
     atomic_write_json(run_dir / "data.json", data_doc)
     atomic_write_json(run_dir / SOURCE, {"data_path": source[0], "env_id": source[1]})
+    record_provenance(run_dir)
+
+
+def record_provenance(run_dir: Path) -> None:
+    """Append this command's provenance to ``provenance.json`` unless it is the last one there."""
+    path = Path(run_dir) / PROVENANCE
+    recorded = read_json(path) if path.is_file() else {}
+    made_by = recorded.get("made_by") if isinstance(recorded, dict) else None
+    made_by = made_by if isinstance(made_by, list) else []
+    if not made_by or made_by[-1] != _as_json(provenance()):
+        atomic_write_json(path, {"made_by": [*made_by, provenance()]})
 
 
 def read_source(run_dir: Path) -> tuple[str, str]:
@@ -204,7 +225,12 @@ def read_table(path: Path, fields: dict[str, type], optional: tuple[str, ...] = 
 def run_config(run_dir: Path) -> FitConfig:
     """The configuration a run was fitted with (every key checked as ``--config``'s are)."""
     path = Path(run_dir) / "run.json"
-    doc = read_table(path, {"config": dict, "dataset": str})
+    recorded = read_json(path) if path.is_file() else None
+    found = recorded.get("format") if isinstance(recorded, dict) else RUN_FORMAT
+    problem = format_problem(path, found, RUN_FORMAT, "run", "fit it again into a new --out")
+    if problem:
+        raise RunDirError(problem)
+    doc = read_table(path, {"format": int, "config": dict, "dataset": str})
     try:
         return from_dict(FitConfig, doc["config"])
     except ConfigError as e:

@@ -10,12 +10,14 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 
 from unrest.config import ConfigError, resolve_fit_config
 from unrest.config.options import check_seeds
 from unrest.evaluation.evaluate import ExpertPolicy, load_policy
 from unrest.pipeline.benchmark import (
     ENTRIES,
+    SUITE_FORMAT,
     SUITES,
     TOWN_SETTINGS,
     Entry,
@@ -33,6 +35,7 @@ from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
 from unrest.pipeline.stages import returns as returns_stage
 from unrest.pipeline.tables import EXPERT
+from unrest.provenance import lock_sha256
 
 
 def test_a_scale_replaces_the_suites_sizes_and_every_models_steps() -> None:
@@ -110,7 +113,9 @@ def test_a_results_directory_refuses_another_scale_and_keeps_its_seeds(tmp_path:
     record_suite(tmp_path, smoke, [2, 1])  # a resume with another seed: merged
     recorded = json.loads((tmp_path / "suite.json").read_text())
     assert recorded["seeds"] == [1, 2] and recorded["collect_episodes"] == 24
-    assert recorded["package_version"] and recorded["machine"]["cpu_count"]
+    assert recorded["format"] == SUITE_FORMAT and recorded["machine"]["cpu_count"]
+    assert recorded["provenance"]["lock_sha256"] == lock_sha256()
+    assert recorded["provenance"]["packages"]["torch"] == torch.__version__
     before = (tmp_path / "suite.json").read_bytes()
     with pytest.raises(ConfigError, match="collect_episodes"):
         record_suite(tmp_path, scaled(smoke, Scale(collect_episodes=99)), [1])

@@ -68,6 +68,8 @@ CASES: dict[str, tuple[Callable[[Path], None], str]] = {
     "data: NaN return": (edit("data.json", at(["max_episode_return"], NAN)), "max_episode"),
     "data: missing key": (edit("data.json", drop("norm")), "missing key(s) ['norm']"),
     "run: config a list": (edit("run.json", at(["config"], [])), "config"),
+    "run: from before formats": (edit("run.json", drop("format")), "a run of no format"),
+    "run: a later format": (edit("run.json", at(["format"], 99)), "a run of format 99"),
     "run: unknown key": (edit("run.json", at(["config", "bogus"], 1)), "bogus"),
     "run: a list": (edit("run.json", lambda d: [d]), "expected a table"),
     "run: context 1e9": (edit("run.json", at(["config", "policy", "context"], 10**9)), "context"),

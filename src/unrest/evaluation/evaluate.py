@@ -41,6 +41,7 @@ from unrest.evaluation.results import (
     claim,
     finished_episodes,
     open_rows,
+    summary_head,
     summary_path,
 )
 from unrest.evaluation.workers import run_in_workers
@@ -284,8 +285,10 @@ class ResultsFile:
         check_seeds(self.setting.seed, self.episodes)
 
     def header(self) -> dict[str, Any]:
-        """The summary's head: the env, the seed and the labels of the rows."""
-        return {"env": self.setting.env_id, "seed": self.setting.seed, **dict(self.label)}
+        """The summary's head: its format and provenance, the env, the seed and the labels of
+        the rows."""
+        setting = self.setting
+        return {**summary_head(), "env": setting.env_id, "seed": setting.seed, **dict(self.label)}
 
     def made_by(self, policy: dict[str, Any]) -> dict[str, Any]:
         """What makes this file's rows, given its policy's identity (``recipe_identity``)."""

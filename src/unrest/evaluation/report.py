@@ -70,6 +70,7 @@ from unrest.evaluation.figures.rollouts import (
     rollout_trace,
 )
 from unrest.evaluation.figures.sensitivity import plot_sensitivity, read_sensitivity
+from unrest.provenance import provenance
 from unrest.runs import (
     check_documents,
     is_finished,
@@ -388,5 +389,6 @@ def build_report(
     if notes:
         lines += ["", "## Skipped", ""] + [f"- {n}" for n in notes]
     (out / f"README{suffix}.md").write_text("\n".join(lines) + "\n")
+    numbers = {"provenance": provenance(), **numbers}  # what software drew these figures
     (out / f"numbers{suffix}.json").write_text(json.dumps(numbers, indent=1, default=str) + "\n")
     return written

@@ -8,7 +8,8 @@ so a results file of ours always has one, and a resume under another setting is 
 naming what differs: rows resume by episode index alone, and another policy's rows would
 otherwise be reported under the new labels. The number of episodes is recorded but not
 compared: episode ``i`` always uses seed ``seed + i``, so a longer or shorter run resumes the
-same sequence.
+same sequence. The summary also records its format (``RESULTS_FORMAT``; a summary of
+another is refused) and ``unrest.provenance``: the commit, the lock and the versions.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from unrest.files import atomic_write_json
+from unrest.provenance import format_problem, provenance
 
 log = logging.getLogger(__name__)
 
@@ -27,8 +29,18 @@ MADE_BY = "made_by"
 """The summary key that records what made a results file; its presence marks the summary ours."""
 
 
+RESULTS_FORMAT = 2
+"""The version of the results file and its summary (1: those from before formats were
+versioned, whose summary has no ``format`` key)."""
+
+
 class ResultsError(ValueError):
     """A results file that is not ours, from another setting, malformed, or unwritable."""
+
+
+def summary_head() -> dict[str, Any]:
+    """The keys every summary of ours starts with: its format and what software made it."""
+    return {"format": RESULTS_FORMAT, "provenance": provenance()}
 
 
 def summary_path(out: Path) -> Path:
@@ -102,6 +114,10 @@ def _ours(summary: Path) -> dict[str, Any] | None:
             f"{summary}: exists and is not the summary of `unrest evaluate`; refusing to "
             "overwrite it: choose another --out"
         )
+    remedy = "evaluate into another --out, or delete the results file and its summary"
+    problem = format_problem(summary, doc.get("format"), RESULTS_FORMAT, "results summary", remedy)
+    if problem:
+        raise ResultsError(problem)
     return doc[MADE_BY]
 
 

@@ -32,7 +32,6 @@ from typing import Any
 
 import torch
 
-from unrest._version import __version__
 from unrest.config import TRAINED_MODELS, ConfigError, FitConfig, Method, resolve_fit_config
 from unrest.data.io import load_dataset, save_dataset
 from unrest.evaluation.evaluate import (
@@ -48,6 +47,7 @@ from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
 from unrest.pipeline.stages.returns import LABEL_KEY
 from unrest.pipeline.tables import EXPERT, write_tables
+from unrest.provenance import format_problem, provenance
 from unrest.runs import STAGES, is_finished, stage_config
 from unrest.threads import available_cores
 
@@ -255,6 +255,11 @@ def describe_suite(suite: Suite) -> dict[str, Any]:
     }
 
 
+SUITE_FORMAT = 2
+"""The version of a benchmark's results folder, recorded in ``suite.json`` (1: the folders from
+before formats were versioned)."""
+
+
 def record_suite(out: Path, suite: Suite, seeds: Sequence[int]) -> None:
     """Write ``out/suite.json``; refuse a directory that another suite or scale made, so that
     a resumed run never mixes results of two configurations."""
@@ -262,6 +267,10 @@ def record_suite(out: Path, suite: Suite, seeds: Sequence[int]) -> None:
     path = out / "suite.json"
     if path.is_file():
         previous = json.loads(path.read_text())
+        remedy = "give another --out to run this suite afresh"
+        problem = format_problem(path, previous.get("format"), SUITE_FORMAT, "suite", remedy)
+        if problem:
+            raise ConfigError(problem)
         changed = [k for k, v in described.items() if previous.get(k) != v]
         if changed:
             raise ConfigError(
@@ -271,10 +280,10 @@ def record_suite(out: Path, suite: Suite, seeds: Sequence[int]) -> None:
         known = list(previous.get("seeds", []))
         seeds = [*known, *(s for s in seeds if s not in known)]
     record = {
+        "format": SUITE_FORMAT,
         **described,
         "seeds": list(seeds),
-        "package_version": __version__,
-        "torch_version": torch.__version__,
+        "provenance": provenance(),
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
