@@ -12,6 +12,8 @@ import torch
 from unrest.config import FitConfig, GPTConfig, resolve_fit_config
 from unrest.data.episode import ActionSpec, Episode, EpisodeDataset
 
+pytest_plugins = ["tests.durations"]  # the default run's CPU-time budget
+
 # Tiny models run fastest on one thread, and a busy machine does not oversubscribe its cores;
 # UNREST_THREADS keeps the CLI's and the trainer's thread policy (unrest.threads) there too.
 torch.set_num_threads(1)

@@ -187,6 +187,7 @@ def test_a_segmentation_variant_reads_the_base_runs_labels(
         fit(config, dataset, tmp_path / "other", progress=False)
 
 
+@pytest.mark.slow  # every entry fitted and evaluated: about 5 CPU-minutes, the default run's third
 def test_smoke_suite_writes_every_table(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     # Every method, ablation, variant and sensitivity point fitted and evaluated, on the
     # training scenario, in one worker process (make test runs other test files beside it);

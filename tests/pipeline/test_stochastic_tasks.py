@@ -38,7 +38,11 @@ def reveal_contrast(dataset: EpisodeDataset, run: Path) -> tuple[float, float]:
     return float(labels["u"][shown].mean()), float(labels["u"][~shown].mean())
 
 
-@pytest.mark.parametrize("env_id", ["unrest/Gambling-v0", "unrest/ToyDriving-v0"])
+@pytest.mark.parametrize(
+    "env_id",
+    # the junction's 120 episodes take about 2 CPU-minutes: run with -m slow
+    ["unrest/Gambling-v0", pytest.param("unrest/ToyDriving-v0", marks=pytest.mark.slow)],
+)
 def test_uncertainty_lands_where_the_hidden_outcome_is_revealed(
     env_id: str, tmp_path: Path
 ) -> None:

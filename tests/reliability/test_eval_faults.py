@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from tests.reliability.faulty_env import DIES_ONCE, HANGS_ONCE, RAISES_ALWAYS, ZeroPolicy
 from unrest.evaluation.evaluate import evaluate, finished_episodes
 
@@ -79,6 +81,7 @@ def test_a_worker_with_more_envs_than_episodes_runs_them(tmp_path: Path) -> None
     assert summary["episodes"] == 1 and summary["failed"] == 0
 
 
+@pytest.mark.slow  # a local Ray instance: a dozen processes, which a loaded machine may not start
 def test_the_same_jobs_run_on_a_local_ray_instance(tmp_path: Path) -> None:
     out = tmp_path / "ray.jsonl"
     summary = evaluate(

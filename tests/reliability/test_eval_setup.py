@@ -29,8 +29,12 @@ class UnbuildablePolicy:
         raise ConfigError("unknown config key 'bogus'")
 
 
+# A local Ray instance starts a dozen processes; beside other jobs it may not start in time.
+RAY = pytest.param(0, "local", marks=pytest.mark.slow)
+
+
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize(("workers", "ray_address"), [(0, None), (1, None), (0, "local")])
+@pytest.mark.parametrize(("workers", "ray_address"), [(0, None), (1, None), RAY])
 def test_a_policy_that_cannot_be_built_ends_the_evaluation(
     tmp_path: Path, workers: int, ray_address: str | None
 ) -> None:

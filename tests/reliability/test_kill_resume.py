@@ -105,6 +105,7 @@ def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
+@pytest.mark.slow  # eleven fits of one run, each killed: minutes of CPU
 def test_kill_minus_nine_anywhere_then_resume_is_bit_identical(data: Path, tmp_path: Path) -> None:
     reference = tmp_path / "reference"
     proc = child(data, reference)
