@@ -22,7 +22,7 @@ from typing import Any
 import pytest
 
 TEST_BUDGET_S = 40.0
-RUN_BUDGET_S = 1150.0
+RUN_BUDGET_S = 600.0
 SHOWN = 12
 
 _started: dict[str, float] = {}
