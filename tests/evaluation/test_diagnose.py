@@ -13,8 +13,8 @@ import torch
 from tests.pipeline.test_cli import TINY, invoke, toy_data, unrest_run  # noqa: F401 (fixtures)
 from unrest.data.io import load_dataset
 from unrest.data.windows import pack
-from unrest.evaluation.diagnose import condition_sensitivity
-from unrest.runs import load_decision_model, load_npz
+from unrest.evaluation.diagnose import condition_sensitivity, relabel
+from unrest.runs import check_documents, load_decision_model, load_npz, read_data_document
 from unrest.uncertainty.predictors import KNNPredictor, leave_one_out_flags
 
 
@@ -46,6 +46,20 @@ def test_diagnose_writes_every_section_and_report_draws_it(unrest_run: Path, toy
     code, output = invoke("report", unrest_run, "--no-rollouts")
     assert code == 0, output
     assert any(p.name.endswith("diagnostics.png") for p in (unrest_run / "figures").iterdir())
+
+
+def test_diagnose_relabels_as_the_uncertainty_stage_did(unrest_run: Path, toy_data: Path):  # noqa: F811
+    # The stage's labels.npz against diagnose's relabelling of the same data: one rule for u_t
+    # (t = 0 left unlabelled) and for the segmentation at the run's eps.
+    packed = pack(load_dataset(toy_data), read_data_document(unrest_run)[1])
+    labels = relabel(unrest_run, check_documents(unrest_run), packed)
+    saved = load_npz(unrest_run / "uncertainty" / "labels.npz")
+    first = packed.timestep == 0
+    assert np.all(labels["u"][first] == 0.0) and np.all(saved["u"][first] == 0.0)
+    np.testing.assert_array_equal(labels["u"][~first], labels["u_raw"][~first])
+    np.testing.assert_allclose(labels["u"], saved["u"], rtol=1e-6, atol=1e-9)
+    for key in ("uncertain_step", "in_uncertain_part", "span", "truncated_return"):
+        np.testing.assert_array_equal(labels[key], saved[key], err_msg=key)
 
 
 def test_a_policy_that_ignores_its_condition_reads_zero(unrest_run: Path, toy_data: Path):  # noqa: F811

@@ -58,7 +58,7 @@ from unrest.runs import (
     run_config,
     run_eps,
 )
-from unrest.uncertainty.estimate import label_uncertainty
+from unrest.uncertainty.estimate import label_uncertainty, without_empty_history
 from unrest.uncertainty.predictors import leave_one_out_flags, load_predictor
 from unrest.uncertainty.segment import nearest_seen_span, segment_dataset
 
@@ -74,8 +74,7 @@ def relabel(run: Path, config: FitConfig, packed: PackedDataset) -> dict[str, np
     raw = label_uncertainty(
         model_a, model_s, packed, context=config.returns.label_context, kl=config.segmentation.kl
     ).u
-    labelled = packed.timestep > 0
-    u = np.where(labelled, raw, 0.0)
+    u, _ = without_empty_history(raw, packed.timestep)
     eps = run_eps(run)
     return {"u_raw": raw, "u": u, **segment_dataset(packed, u, eps, config.segmentation)}
 

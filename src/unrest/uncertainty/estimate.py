@@ -78,6 +78,17 @@ def label_uncertainty(
     return UncertaintyLabels(**out)
 
 
+def without_empty_history(u: np.ndarray, timestep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """u_t [N] with 0 at every t = 0, and the [N] bool mask of the labelled steps (t > 0).
+
+    At t = 0 model A has seen only its start token, so the KL compares "no history" with s_0
+    and would open an uncertain part at the start of every episode; the authors never label
+    an empty-history step, so neither do we.
+    """
+    labelled = timestep > 0
+    return np.where(labelled, u, 0.0), labelled
+
+
 def resolve_threshold(u: np.ndarray, eps: float, quantile: float) -> float:
     """eps as given, or as a quantile of the dataset's u when ``quantile`` is in (0, 1)."""
     if 0.0 < quantile < 1.0:

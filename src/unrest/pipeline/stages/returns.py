@@ -26,7 +26,12 @@ from unrest.runs import (
     load_return_model,
     save_npz,
 )
-from unrest.uncertainty.estimate import UncertaintyLabels, label_uncertainty, resolve_threshold
+from unrest.uncertainty.estimate import (
+    UncertaintyLabels,
+    label_uncertainty,
+    resolve_threshold,
+    without_empty_history,
+)
 from unrest.uncertainty.segment import (
     segment_dataset,
 )
@@ -163,11 +168,8 @@ def stage_uncertainty(ctx: FitContext) -> dict[str, Any]:
     seconds = time.perf_counter() - t0
     if not np.all(np.isfinite(labels.u)):
         raise FloatingPointError("u_t is not finite for some steps; the return models diverged")
-    # At t = 0 model A has seen only its start token, so the KL compares "no history" with s_0
-    # and would open an uncertain part at the start of every episode; the authors never label
-    # an empty-history step, so neither do we (u = 0 there, and eps ignores those steps).
-    labelled = ctx.packed.timestep > 0
-    u = np.where(labelled, labels.u, 0.0)
+    u, labelled = without_empty_history(labels.u, ctx.packed.timestep)
+    # eps is a quantile of the labelled steps only: the zeros at t = 0 are no reading.
     eps = resolve_threshold(u[labelled] if labelled.any() else u, seg.eps, seg.eps_quantile)
     segmentation = segment_dataset(ctx.packed, u, eps, seg)
     arrays = {
