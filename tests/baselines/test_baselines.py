@@ -34,9 +34,10 @@ from unrest.baselines import (
     fit_baseline,
     load_baseline_policy,
 )
+from unrest.baselines.act import build_act
+from unrest.baselines.common import TransitionSampler, TwinQCritic, expectile_loss, transitions
 from unrest.baselines.cql import conservative_penalty_discrete
-from unrest.baselines.iql import expectile_loss
-from unrest.config import TrainConfig
+from unrest.config import ActConfig, TrainConfig
 from unrest.data.episode import ActionSpec, Episode, EpisodeDataset
 from unrest.data.windows import pack
 from unrest.engine.inference import inference
@@ -274,6 +275,41 @@ def test_expectile_loss_matches_the_plain_formula() -> None:
         opt.step()
     # Stationarity: 0.9 * (1 - v) = 0.1 * 3 v  =>  v = 0.9 / 1.2 = 0.75 (the mean is 0.25).
     assert v.item() == pytest.approx(0.75, abs=1e-4)
+
+
+@pytest.mark.parametrize("kind", ["discrete", "box"])
+def test_the_twin_q_critic_of_iql_and_act_matches_its_formula(kind: str) -> None:
+    # One critic serves IQL and ACT: its tensors keep the names their saved runs hold, and its
+    # loss is V's expectile regression on the min target Q plus each Q's TD error.
+    dataset = dataset_of(kind)
+    packed = pack(dataset)
+    iql = build_baseline("iql", dataset, packed, small_config("iql"), CPU, seed=1)[0]
+    act = build_act(dataset, packed, replace(ActConfig(), hidden=SMALL), CPU, seed=1)[0]
+    critic = [f"{n}.net.{i}.{p}" for n in ("q1", "q2", "target_q1", "target_q2") for i in (0, 2, 4)
+              for p in ("weight", "bias")]  # fmt: skip
+    critic += [f"value.{i}.{p}" for i in (0, 2, 4) for p in ("weight", "bias")]
+    assert sorted(act.state_dict()) == sorted(critic)
+    assert {k for k in iql.state_dict() if not k.startswith("policy.")} == set(critic)
+    batch = TransitionSampler(transitions(dataset, packed), CPU).sample(
+        np.random.default_rng(0), 64
+    )
+    for module in (iql, act):
+        assert isinstance(module, TwinQCritic)
+        cfg = module.config
+        loss, target_q, v = module.critic_loss(batch, cfg)  # the targets move first, then read
+        s, a = batch.states, batch.action_targets
+        with torch.no_grad():
+            q_min = torch.minimum(module.target_q1(s, a), module.target_q2(s, a))
+            td = (
+                batch.rewards
+                + cfg.discount * (1 - batch.dones) * module.value(batch.next_states)[:, 0]
+            )
+            u = q_min - module.value(s)[:, 0]
+            expected = (torch.where(u < 0, 1 - cfg.expectile, cfg.expectile) * u**2).mean()
+            expected += ((module.q1(s, a) - td) ** 2).mean() + ((module.q2(s, a) - td) ** 2).mean()
+        torch.testing.assert_close(loss.detach(), expected)
+        torch.testing.assert_close(target_q, q_min)
+        torch.testing.assert_close(v.detach(), module.value(s)[:, 0].detach())
 
 
 def test_discrete_cql_penalty_pushes_unseen_actions_down() -> None:

@@ -27,8 +27,8 @@ Deviations from the paper and its code (all for a small, CPU-sized implementatio
 
 * Value learning: the code's default (``v_target=True``) regresses both Q and V on the TD
   target r + discount V_target(s') with a Polyak-averaged V; we use IQL's form (V on the
-  min of twin target Q, Q on r + discount V(s'), targets Polyak-averaged as in
-  ``unrest.baselines.iql``). With the code's expectile 0.5 both give V = E[Q]; only the form
+  min of twin target Q, Q on r + discount V(s'), targets Polyak-averaged: IQL's own critic,
+  ``unrest.baselines.common.TwinQCritic``). With the code's expectile 0.5 both give V = E[Q]; only the form
   differs. Twin Q nets with the minimum for V's target (the code's ``DoubleCritic`` with
   ``reduce="min"``); the labels read the mean of the online twins minus V, as its relabelling.
 * One optimiser (AdamW, one learning rate) for the critic's three losses, summed per step, in
@@ -61,13 +61,12 @@ from torch import nn
 from unrest.baselines.common import (
     Batch,
     TransitionSampler,
-    frozen_copy,
+    TwinQCritic,
+    expectile_loss,
     mlp,
-    polyak_,
     read_fitted,
     transitions,
 )
-from unrest.baselines.iql import QNet, expectile_loss
 from unrest.config import ActConfig, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset
 from unrest.data.windows import PackedDataset
@@ -79,33 +78,15 @@ from unrest.engine.trainer import LossFn, TrainResult, clear_checkpoints, train
 # Stage 1: in-sample value iteration
 
 
-class ActCritic(nn.Module):
-    """Twin Q nets, their Polyak targets and V; trained in return-scale units."""
+class ActCritic(TwinQCritic):
+    """IQL's twin-Q critic and V, trained in return-scale units, read as IAE advantages."""
 
     def __init__(self, obs_dim: int, spec: ActionSpec, config: ActConfig) -> None:
-        super().__init__()
+        super().__init__(obs_dim, spec, config)
         self.config = config
-        self.q1 = QNet(obs_dim, spec, config.hidden)
-        self.q2 = QNet(obs_dim, spec, config.hidden)
-        self.target_q1 = frozen_copy(self.q1)
-        self.target_q2 = frozen_copy(self.q2)
-        self.value = mlp(obs_dim, 1, config.hidden)
 
     def loss(self, batch: Batch) -> torch.Tensor:
-        cfg = self.config
-        polyak_(self.target_q1, self.q1, cfg.tau)
-        polyak_(self.target_q2, self.q2, cfg.tau)
-        a = batch.action_targets
-        with torch.no_grad():
-            target_q = torch.minimum(
-                self.target_q1(batch.states, a), self.target_q2(batch.states, a)
-            )  # [B]
-            next_v = self.value(batch.next_states)[:, 0]  # [B]
-            td_target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
-        v = self.value(batch.states)[:, 0]  # [B]
-        value_loss = expectile_loss(target_q - v, cfg.expectile).mean()
-        q_loss = sum((q(batch.states, a) - td_target).pow(2).mean() for q in (self.q1, self.q2))
-        return value_loss + q_loss
+        return self.critic_loss(batch, self.config)[0]
 
     def advantage(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """IAE: mean of the online twins minus V. states [B, obs_dim] -> [B] (scale units)."""

@@ -11,7 +11,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, Protocol, TypeVar
 
 import numpy as np
 import torch
@@ -86,6 +86,16 @@ def detached_params(module: nn.Module) -> dict[str, torch.Tensor]:
     """The module's parameters cut from autograd, for ``torch.func.functional_call``: a loss
     through them sends gradients to its inputs only (an actor's actions), not to the module."""
     return {k: v.detach() for k, v in module.named_parameters()}
+
+
+def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+    """L_2^tau(u) = |tau - 1(u < 0)| u^2, elementwise.  # diff: [B] -> [B]
+
+    With tau > 0.5, positive residuals (Q above V) cost more, so V tends to an upper expectile
+    of Q over the data's actions: a soft maximum that never evaluates unseen actions.
+    """
+    weight = torch.where(diff < 0, 1.0 - expectile, expectile)
+    return weight * diff.pow(2)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -170,6 +180,74 @@ class TransitionSampler:
             dones=self.dones[i],
             index=i,
         )
+
+
+# ---------------------------------------------------------------------------------------------
+# Critics
+
+
+class QNet(nn.Module):
+    """Q(s, a). Box: an MLP over [s, a]. Discrete: one output per action, read at a."""
+
+    def __init__(self, obs_dim: int, spec: ActionSpec, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.discrete = spec.is_discrete
+        in_dim = obs_dim if self.discrete else obs_dim + spec.dim
+        self.net = mlp(in_dim, spec.n if self.discrete else 1, hidden)
+
+    def forward(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """states [B, obs_dim], actions [B, act_dim] in [-1, 1] or [B] int64 -> Q [B]."""
+        if self.discrete:
+            return self.net(states).gather(-1, actions.long()[:, None])[:, 0]
+        return self.net(torch.cat([states, actions], dim=-1))[:, 0]
+
+
+class CriticConfig(Protocol):
+    """The settings a ``TwinQCritic`` reads (``IQLConfig`` and ``ActConfig`` have them)."""
+
+    @property
+    def hidden(self) -> tuple[int, ...]: ...
+    @property
+    def expectile(self) -> float: ...
+    @property
+    def discount(self) -> float: ...
+    @property
+    def tau(self) -> float: ...
+
+
+class TwinQCritic(nn.Module):
+    """Twin Q nets, their Polyak targets and V, trained in sample (IQL's critic, which ACT's
+    value iteration uses too): V by expectile regression on min_i Qtarget_i(s, a), the data's
+    actions only; each Q by MSE to r + discount * (1 - done) * V(s')."""
+
+    def __init__(self, obs_dim: int, spec: ActionSpec, config: CriticConfig) -> None:
+        super().__init__()
+        self.q1 = QNet(obs_dim, spec, config.hidden)
+        self.q2 = QNet(obs_dim, spec, config.hidden)
+        self.target_q1 = frozen_copy(self.q1)
+        self.target_q2 = frozen_copy(self.q2)
+        self.value = mlp(obs_dim, 1, config.hidden)
+
+    def critic_loss(
+        self, batch: Batch, config: CriticConfig
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(V's loss plus both Q losses, min_i Qtarget_i(s, a) [B] outside autograd, V(s) [B]);
+        the targets move first (``polyak_``), so step s reads lerp(target_{s-1}, online_s)."""
+        polyak_(self.target_q1, self.q1, config.tau)
+        polyak_(self.target_q2, self.q2, config.tau)
+        a = batch.action_targets
+        with torch.no_grad():
+            target_q = torch.minimum(
+                self.target_q1(batch.states, a), self.target_q2(batch.states, a)
+            )  # [B]
+            next_v = self.value(batch.next_states)[:, 0]  # [B]
+            td_target = batch.rewards + config.discount * (1.0 - batch.dones) * next_v
+        v = self.value(batch.states)[:, 0]  # [B]
+        value_loss = expectile_loss(target_q - v, config.expectile).mean()
+        q_loss = (self.q1(batch.states, a) - td_target).pow(2).mean() + (
+            self.q2(batch.states, a) - td_target
+        ).pow(2).mean()
+        return value_loss + q_loss, target_q, v
 
 
 # ---------------------------------------------------------------------------------------------

@@ -33,12 +33,12 @@ from torch.func import functional_call
 from unrest.baselines.common import (
     BaselineModule,
     Batch,
+    QNet,
     detached_params,
     frozen_copy,
     mlp,
     polyak_,
 )
-from unrest.baselines.iql import QNet
 from unrest.config import CQLConfig
 from unrest.data.episode import ActionSpec
 

@@ -23,79 +23,27 @@ the paper) use Q-heads with one output per action and a categorical policy.
 from __future__ import annotations
 
 import torch
-from torch import nn
 
-from unrest.baselines.common import (
-    BaselineModule,
-    Batch,
-    WeightedBCPolicy,
-    frozen_copy,
-    mlp,
-    polyak_,
-)
+from unrest.baselines.common import BaselineModule, Batch, TwinQCritic, WeightedBCPolicy
 from unrest.config import IQLConfig
 from unrest.data.episode import ActionSpec
 
 
-def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
-    """L_2^tau(u) = |tau - 1(u < 0)| u^2, elementwise.  # diff: [B] -> [B]
-
-    With tau > 0.5, positive residuals (Q above V) cost more, so V tends to an upper expectile
-    of Q over the data's actions: a soft maximum that never evaluates unseen actions.
-    """
-    weight = torch.where(diff < 0, 1.0 - expectile, expectile)
-    return weight * diff.pow(2)
-
-
-class QNet(nn.Module):
-    """Q(s, a). Box: an MLP over [s, a]. Discrete: one output per action, read at a."""
-
-    def __init__(self, obs_dim: int, spec: ActionSpec, hidden: tuple[int, ...]) -> None:
-        super().__init__()
-        self.discrete = spec.is_discrete
-        in_dim = obs_dim if self.discrete else obs_dim + spec.dim
-        self.net = mlp(in_dim, spec.n if self.discrete else 1, hidden)
-
-    def forward(self, states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """states [B, obs_dim], actions [B, act_dim] in [-1, 1] or [B] int64 -> Q [B]."""
-        if self.discrete:
-            return self.net(states).gather(-1, actions.long()[:, None])[:, 0]
-        return self.net(torch.cat([states, actions], dim=-1))[:, 0]
-
-
-class IQL(BaselineModule):
+class IQL(BaselineModule, TwinQCritic):
     """Twin Q nets and their targets, V, and the advantage-weighted policy."""
 
     def __init__(self, obs_dim: int, spec: ActionSpec, config: IQLConfig) -> None:
-        super().__init__()
+        super().__init__(obs_dim, spec, config)
         self.config = config
-        self.q1 = QNet(obs_dim, spec, config.hidden)
-        self.q2 = QNet(obs_dim, spec, config.hidden)
-        self.target_q1 = frozen_copy(self.q1)
-        self.target_q2 = frozen_copy(self.q2)
-        self.value = mlp(obs_dim, 1, config.hidden)
         self.policy = WeightedBCPolicy(obs_dim, spec, config.hidden)
 
     def loss(self, batch: Batch) -> torch.Tensor:
         cfg = self.config
-        polyak_(self.target_q1, self.q1, cfg.tau)
-        polyak_(self.target_q2, self.q2, cfg.tau)
-        a = batch.action_targets
-        with torch.no_grad():
-            target_q = torch.minimum(
-                self.target_q1(batch.states, a), self.target_q2(batch.states, a)
-            )
-            next_v = self.value(batch.next_states)[:, 0]
-            td_target = batch.rewards + cfg.discount * (1.0 - batch.dones) * next_v
-        v = self.value(batch.states)[:, 0]
-        value_loss = expectile_loss(target_q - v, cfg.expectile).mean()
-        q_loss = (self.q1(batch.states, a) - td_target).pow(2).mean() + (
-            self.q2(batch.states, a) - td_target
-        ).pow(2).mean()
+        critic_loss, target_q, v = self.critic_loss(batch, cfg)
         with torch.no_grad():
             weights = torch.exp(cfg.temperature * (target_q - v)).clamp(max=cfg.max_weight)
-        actor_loss = -(weights * self.policy.log_prob(batch.states, a)).mean()
-        return value_loss + q_loss + actor_loss
+        actor_loss = -(weights * self.policy.log_prob(batch.states, batch.action_targets)).mean()
+        return critic_loss + actor_loss
 
     def act(self, states: torch.Tensor) -> torch.Tensor:
         # The policy extracted by AWR, not argmax Q: that is IQL's policy for both kinds.
