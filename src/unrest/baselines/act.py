@@ -28,9 +28,10 @@ Deviations from the paper and its code (all for a small, CPU-sized implementatio
 * Value learning: the code's default (``v_target=True``) regresses both Q and V on the TD
   target r + discount V_target(s') with a Polyak-averaged V; we use IQL's form (V on the
   min of twin target Q, Q on r + discount V(s'), targets Polyak-averaged: IQL's own critic,
-  ``unrest.baselines.common.TwinQCritic``). With the code's expectile 0.5 both give V = E[Q]; only the form
-  differs. Twin Q nets with the minimum for V's target (the code's ``DoubleCritic`` with
-  ``reduce="min"``); the labels read the mean of the online twins minus V, as its relabelling.
+  ``unrest.baselines.common.TwinQCritic``). With the code's expectile 0.5 both give
+  V = E[Q]; only the form differs. Twin Q nets with the minimum for V's target (the code's
+  ``DoubleCritic`` with ``reduce="min"``); the labels read the mean of the online twins minus
+  V, as its relabelling.
 * One optimiser (AdamW, one learning rate) for the critic's three losses, summed per step, in
   place of separate Adam optimisers; no weight decay on the predictor (the code's: 5e-4).
 * Rewards enter the critic divided by the data's return scale (the advantages are reported in
