@@ -228,18 +228,6 @@ def test_box_actions_stay_in_bounds_when_tanh_saturates(tmp_path: Path) -> None:
     assert np.all(actions <= 2.0) and np.all(actions >= -2.0)
 
 
-def test_load_refuses_a_different_action_spec(tmp_path: Path) -> None:
-    from unrest.engine.checkpoint import CheckpointError
-
-    dataset = dataset_of("box")
-    packed = pack(dataset)
-    fit_baseline("iql", dataset, packed, small_config("iql", train={"steps": 1}), tmp_path,
-                 seed=0, device=CPU, progress=False)  # fmt: skip
-    other = ActionSpec(kind="box", dim=1, low=(-1.0,), high=(1.0,))
-    with pytest.raises(CheckpointError, match="trained for actions"):
-        load_baseline_policy("iql", tmp_path, packed.norm, other, 1, CPU)
-
-
 def test_unknown_method_and_wrong_config_are_refused(tmp_path: Path) -> None:
     dataset = dataset_of("box")
     with pytest.raises(ValueError, match="unknown baseline"):

@@ -26,6 +26,7 @@ from unrest.baselines.common import (
     BaselineModule,
     BaselinePolicy,
     TransitionSampler,
+    check_action_spec,
     transitions,
 )
 from unrest.baselines.cql import CQL
@@ -199,9 +200,5 @@ def load_baseline_policy(
     """The trained baseline in ``out_dir`` as a deterministic ``BatchPolicy`` for ``n_envs``
     envs."""
     module, doc = load_baseline_module(method, out_dir, device)
-    saved = ActionSpec.from_json(doc["spec"]["action_spec"])
-    if saved != action_spec:
-        raise CheckpointError(
-            f"{out_dir}: the model was trained for actions {saved}, not {action_spec}"
-        )
+    check_action_spec(doc["spec"]["action_spec"], action_spec, out_dir)
     return BaselinePolicy(module, norm, action_spec, n_envs, device, method)

@@ -21,7 +21,7 @@ from torch import nn
 from unrest.config import from_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset, unscale_actions
-from unrest.engine.checkpoint import load_model_document
+from unrest.engine.checkpoint import CheckpointError, load_model_document
 from unrest.engine.inference import inference
 
 C = TypeVar("C")
@@ -48,6 +48,16 @@ def read_fitted(directory: Path, name: str, config_cls: type[C]) -> FittedDocume
         int(doc["spec"]["obs_dim"]),
         ActionSpec.from_json(doc["spec"]["action_spec"]),
     )
+
+
+def check_action_spec(saved: dict[str, Any], action_spec: ActionSpec, directory: Path) -> None:
+    """Refuse (``CheckpointError``) to act in an env whose actions ``action_spec`` are not those
+    the model in ``directory`` was trained for (``saved``: its document's action spec)."""
+    trained = ActionSpec.from_json(saved)
+    if trained != action_spec:
+        raise CheckpointError(
+            f"{directory}: the model was trained for actions {trained}, not {action_spec}"
+        )
 
 
 def mlp(in_dim: int, out_dim: int, hidden: Sequence[int]) -> nn.Sequential:

@@ -75,7 +75,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from unrest.baselines.common import detached_params, mlp, read_fitted
+from unrest.baselines.common import check_action_spec, detached_params, mlp, read_fitted
 from unrest.baselines.esper import (
     EpisodeBatch,
     EpisodeSampler,
@@ -87,7 +87,6 @@ from unrest.config import DocConfig, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset, unscale_actions
 from unrest.engine.checkpoint import (
-    CheckpointError,
     load_weights,
     save_model,
 )
@@ -354,10 +353,6 @@ def load_doc_policy(
     if unknown:
         raise ValueError(f"DoC takes the overrides deterministic and n_samples, not {unknown}")
     model, doc = load_doc(directory, device)
-    saved = ActionSpec.from_json(doc["spec"]["action_spec"])
-    if saved != action_spec:
-        raise CheckpointError(
-            f"{directory}: the model was trained for actions {saved}, not {action_spec}"
-        )
+    check_action_spec(doc["spec"]["action_spec"], action_spec, directory)
     return DocPolicy(model, norm, action_spec, n_envs, device, float(doc["extra"]["return_scale"]),
                      **overrides)  # fmt: skip

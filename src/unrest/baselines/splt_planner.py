@@ -17,11 +17,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from unrest.baselines.common import BaselinePolicy
+from unrest.baselines.common import BaselinePolicy, check_action_spec
 from unrest.baselines.splt import Splt, all_latents, load_splt
 from unrest.config import SpltConfig, from_dict, merge
 from unrest.data.episode import ActionSpec, NormStats
-from unrest.engine.checkpoint import CheckpointError
 
 PLAN_SETTINGS = ("horizon", "context", "aggregate")
 """The ``SpltConfig`` fields the planner reads; ``unrest evaluate --set`` may override them."""
@@ -152,9 +151,7 @@ def load_splt_policy(
     """The planner of the model in ``out_dir`` for ``n_envs`` envs; ``overrides`` may set the
     ``PLAN_SETTINGS`` (and ``deterministic=True``: SPLT plans deterministically)."""
     model, doc = load_splt(out_dir, device)
-    saved = ActionSpec.from_json(doc["extra"]["action_spec"])
-    if saved != action_spec:
-        raise CheckpointError(f"{out_dir}: trained for actions {saved}, not {action_spec}")
+    check_action_spec(doc["extra"]["action_spec"], action_spec, out_dir)
     if not overrides.pop("deterministic", True):
         raise ValueError("SPLT's planner is deterministic: it has no sampled actions")
     unknown = set(overrides) - set(PLAN_SETTINGS)

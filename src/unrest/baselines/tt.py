@@ -59,11 +59,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from unrest.baselines.common import read_fitted
+from unrest.baselines.common import check_action_spec, read_fitted
 from unrest.config import TtConfig, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset, unscale_actions
-from unrest.engine.checkpoint import CheckpointError, load_weights, save_model
+from unrest.engine.checkpoint import load_weights, save_model
 from unrest.engine.inference import inference
 from unrest.engine.trainer import LossFn, clear_checkpoints, train
 from unrest.models.gpt import GPT
@@ -443,9 +443,5 @@ def load_tt_policy(
     if unknown:
         raise ValueError(f"TT takes the overrides {', '.join(sorted(known))}, not {unknown}")
     model, doc = load_tt(directory, device)
-    saved = ActionSpec.from_json(doc["spec"]["action_spec"])
-    if saved != action_spec:
-        raise CheckpointError(
-            f"{directory}: the model was trained for actions {saved}, not {action_spec}"
-        )
+    check_action_spec(doc["spec"]["action_spec"], action_spec, directory)
     return TtPolicy(model, norm, action_spec, n_envs, device, **overrides)
