@@ -64,14 +64,14 @@ from unrest.baselines.common import (
     TransitionSampler,
     TwinQCritic,
     expectile_loss,
+    load_stages,
     mlp,
-    read_fitted,
     transitions,
 )
 from unrest.config import ActConfig, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset
 from unrest.data.windows import PackedDataset
-from unrest.engine.checkpoint import load_weights, save_model
+from unrest.engine.checkpoint import save_model
 from unrest.engine.inference import inference
 from unrest.engine.trainer import LossFn, TrainResult, clear_checkpoints, train
 
@@ -216,9 +216,13 @@ def fit_act(
 
 def load_act(directory: Path, device: torch.device) -> tuple[ActCritic, AdvantageCommand]:
     """Stages 1 and 2 as ``fit_act`` saved them in ``directory``."""
-    f = read_fitted(directory, "critic", ActConfig)
-    critic = ActCritic(f.obs_dim, f.action_spec, f.config).to(device)
-    command = AdvantageCommand(f.obs_dim, f.config).to(device)
-    load_weights(directory, "critic", critic, device)
-    load_weights(directory, "command", command, device)
-    return critic, command
+    return load_stages(
+        directory,
+        device,
+        ("critic", "command"),
+        ActConfig,
+        lambda f: (
+            ActCritic(f.obs_dim, f.action_spec, f.config),
+            AdvantageCommand(f.obs_dim, f.config),
+        ),
+    )

@@ -8,7 +8,7 @@ wrapper maps back to the env's bounds, with ``unscale_actions``.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Generic, Protocol, TypeVar
@@ -21,10 +21,12 @@ from torch import nn
 from unrest.config import from_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset, unscale_actions
-from unrest.engine.checkpoint import CheckpointError, load_model_document
+from unrest.engine.checkpoint import CheckpointError, load_model_document, load_weights
 from unrest.engine.inference import inference
 
 C = TypeVar("C")
+M = TypeVar("M", bound=nn.Module)
+N = TypeVar("N", bound=nn.Module)
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,23 @@ def read_fitted(directory: Path, name: str, config_cls: type[C]) -> FittedDocume
         int(doc["spec"]["obs_dim"]),
         ActionSpec.from_json(doc["spec"]["action_spec"]),
     )
+
+
+def load_stages(
+    directory: Path,
+    device: torch.device,
+    names: tuple[str, str],
+    config_cls: type[C],
+    build: Callable[[FittedDocument[C]], tuple[M, N]],
+) -> tuple[M, N]:
+    """The two modules a two-stage fit (ACT, ESPER) saved in ``directory`` under ``names``:
+    ``build`` makes them from the first one's document, then each gets its saved weights."""
+    f = read_fitted(directory, names[0], config_cls)
+    first, second = build(f)
+    first, second = first.to(device), second.to(device)
+    load_weights(directory, names[0], first, device)
+    load_weights(directory, names[1], second, device)
+    return first, second
 
 
 def check_action_spec(saved: dict[str, Any], action_spec: ActionSpec, directory: Path) -> None:

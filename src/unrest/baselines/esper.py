@@ -57,11 +57,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from unrest.baselines.common import detached_params, mlp, read_fitted, transitions
+from unrest.baselines.common import detached_params, load_stages, mlp, transitions
 from unrest.config import EsperConfig, to_dict
 from unrest.data.episode import ActionSpec, EpisodeDataset
 from unrest.data.windows import PackedDataset
-from unrest.engine.checkpoint import load_weights, save_model
+from unrest.engine.checkpoint import save_model
 from unrest.engine.trainer import LossFn, TrainResult, clear_checkpoints, train
 
 # ---------------------------------------------------------------------------------------------
@@ -336,9 +336,13 @@ def fit_esper(
 
 def load_esper(directory: Path, device: torch.device) -> tuple[EsperClusters, ReturnHead]:
     """Stages 1 and 2 as ``fit_esper`` saved them in ``directory``."""
-    f = read_fitted(directory, "clusters", EsperConfig)
-    clusters = EsperClusters(f.obs_dim, f.action_spec, f.config).to(device)
-    head = ReturnHead(f.obs_dim, f.config).to(device)
-    load_weights(directory, "clusters", clusters, device)
-    load_weights(directory, "returns", head, device)
-    return clusters, head
+    return load_stages(
+        directory,
+        device,
+        ("clusters", "returns"),
+        EsperConfig,
+        lambda f: (
+            EsperClusters(f.obs_dim, f.action_spec, f.config),
+            ReturnHead(f.obs_dim, f.config),
+        ),
+    )
