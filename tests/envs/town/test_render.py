@@ -6,6 +6,7 @@ import numpy as np
 from PIL import Image
 
 from unrest.envs.town import make_expert
+from unrest.envs.town.geometry import lane_quads
 from unrest.envs.town.render import EGO, save_gif
 
 
@@ -32,3 +33,12 @@ def test_no_render_mode_renders_nothing(make_env) -> None:
     env = make_env(town="grid", route_length=(150.0, 250.0))
     env.reset(seed=0)
     assert env.render() is None
+
+
+def test_lane_quads_cover_each_segment_to_both_sides() -> None:
+    # The paved raster and the frames draw a lane with these quads (lane_quads, one rule).
+    pts = [(0.0, 0.0), (4.0, 0.0), (4.0, 0.0), (4.0, 3.0)]  # the middle segment has no length
+    assert list(lane_quads(pts, 0.5)) == [
+        [(0.0, 0.5), (4.0, 0.5), (4.0, -0.5), (0.0, -0.5)],
+        [(3.5, 0.0), (3.5, 3.0), (4.5, 3.0), (4.5, 0.0)],
+    ]

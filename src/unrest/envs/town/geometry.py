@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 from PIL import Image, ImageDraw
@@ -45,6 +46,18 @@ def boxes_overlap(a: Box, b: Box) -> bool:
     return True
 
 
+def lane_quads(pts: Sequence[tuple[float, float]], r: float) -> Iterator[list[tuple[float, float]]]:
+    """The rectangle around each segment of the polyline ``pts``, ``r`` to either side of it
+    (a zero-length segment has none): a lane's paved area, segment by segment. Filled quads,
+    not PIL's wide lines, which leave aliasing gaps between abutting diagonal lanes."""
+    for (ax, ay), (bx, by) in itertools.pairwise(pts):
+        d = math.hypot(bx - ax, by - ay)
+        if d == 0.0:
+            continue
+        nx, ny = -(by - ay) / d * r, (bx - ax) / d * r
+        yield [(ax + nx, ay + ny), (bx + nx, by + ny), (bx - nx, by - ny), (ax - nx, ay - ny)]
+
+
 RASTER_RESOLUTION = 0.5  # m per cell of the paved-area raster
 
 
@@ -73,24 +86,10 @@ def paved_raster(town: str) -> tuple[np.ndarray, float, float]:
         if lane.kind == "walkingarea" and len(pts) >= 3:
             draw.polygon(pts, fill=1)
         elif len(pts) >= 2:
-            # Filled quads per segment (PIL's wide lines leave aliasing gaps between abutting
-            # diagonal lanes), a quarter metre wider than the lane on each side, and discs at
-            # the joints.
+            # A quarter metre wider than the lane on each side, and discs at the joints.
             r = (0.5 * lane.width + 0.25) / RASTER_RESOLUTION
-            for (ax, ay), (bx, by) in itertools.pairwise(pts):
-                d = math.hypot(bx - ax, by - ay)
-                if d == 0.0:
-                    continue
-                nx, ny = -(by - ay) / d * r, (bx - ax) / d * r
-                draw.polygon(
-                    [
-                        (ax + nx, ay + ny),
-                        (bx + nx, by + ny),
-                        (bx - nx, by - ny),
-                        (ax - nx, ay - ny),
-                    ],
-                    fill=1,
-                )
+            for quad in lane_quads(pts, r):
+                draw.polygon(quad, fill=1)
             for cx, cy in pts:
                 draw.ellipse((cx - r, cy - r, cx + r, cy + r), fill=1)
     return np.asarray(img, dtype=bool), x0, y0

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from unrest.envs.town.geometry import box_corners
+from unrest.envs.town.geometry import box_corners, lane_quads
 from unrest.envs.town.perception import Perception, Scene
 from unrest.envs.town.world import Lane, load_map
 
@@ -165,16 +165,8 @@ class TopDownRenderer:
             if len(pts) >= 3:
                 draw.polygon(pts, fill=color)
             return
-        r = 0.5 * ln.width * self.scale
-        for (ax, ay), (bx, by) in itertools.pairwise(pts):
-            d = math.hypot(bx - ax, by - ay)
-            if d == 0.0:
-                continue
-            nx, ny = -(by - ay) / d * r, (bx - ax) / d * r
-            draw.polygon(
-                [(ax + nx, ay + ny), (bx + nx, by + ny), (bx - nx, by - ny), (ax - nx, ay - ny)],
-                fill=color,
-            )
+        for quad in lane_quads(pts, 0.5 * ln.width * self.scale):
+            draw.polygon(quad, fill=color)
 
     def _zebra(self, draw: ImageDraw.ImageDraw, ln: Lane, px: ToPixel) -> None:
         """Stripes along the crossing's axis every metre, as wide as the crossing."""
