@@ -1,4 +1,4 @@
-"""Shared helpers of the benchmark scripts: timing, machine facts, JSON results.
+"""Shared helpers of the benchmark scripts: latency percentiles, machine facts, JSON results.
 
 Every benchmark measures two things in one run on the same machine, prints their ratio and
 writes ``benchmarks/results/NAME.json`` with the figures and the machine they came from.
@@ -14,7 +14,6 @@ import resource
 import subprocess
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -90,28 +89,6 @@ def write_result(name: str, result: dict[str, Any], out: Path | None = None) -> 
     path.write_text(json.dumps(doc, indent=2, sort_keys=False, default=float) + "\n")
     print(f"wrote {path.relative_to(REPO) if path.is_relative_to(REPO) else path}")
     return path
-
-
-def timed(fn: Callable[[], Any], repeat: int = 1) -> tuple[float, Any]:
-    """Best wall time of ``repeat`` calls (seconds) and the last result."""
-    best, out = float("inf"), None
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
-
-
-def latencies(fn: Callable[[], Any], n: int, warmup: int = 5) -> np.ndarray:
-    """Per-call wall times (seconds) of ``n`` calls after ``warmup`` untimed ones."""
-    for _ in range(warmup):
-        fn()
-    out = np.empty(n)
-    for i in range(n):
-        t0 = time.perf_counter()
-        fn()
-        out[i] = time.perf_counter() - t0
-    return out
 
 
 def percentiles_ms(t: np.ndarray) -> dict[str, float]:

@@ -141,7 +141,6 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         self.render_mode = render_mode
         self.ego_cfg = ego or EgoConfig()
         self.task = task or TaskConfig()
-        self.traffic_mode = traffic
         base = TRAFFIC_MODES[traffic]
         self.traffic = replace(
             base,
