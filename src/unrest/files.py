@@ -19,7 +19,12 @@ from pathlib import Path
 from typing import Any
 
 
-class CheckpointError(RuntimeError):
+class DocumentError(RuntimeError):
+    """A document unrest wrote and reads back (a run's, a stage's, a checkpoint's) is missing,
+    not valid JSON, or not what it should hold: the user's files to fix, not a bug."""
+
+
+class CheckpointError(DocumentError):
     """A checkpoint is missing, corrupt, of another format version, or not safetensors."""
 
 
@@ -128,10 +133,12 @@ def finite_or_none(obj: Any) -> Any:
     return obj
 
 
-def read_json(path: Path) -> Any:
+def read_json(path: Path, error: type[DocumentError] = DocumentError) -> Any:
+    """The JSON document at ``path``, refused with ``error`` when it is missing or not JSON
+    (a checkpoint's readers pass ``CheckpointError``)."""
     if not path.is_file():
-        raise CheckpointError(f"missing file: {path}")
+        raise error(f"missing file: {path}")
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{path} is not valid JSON ({e})") from e
+        raise error(f"{path} is not valid JSON ({e})") from e

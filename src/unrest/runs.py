@@ -41,6 +41,7 @@ from unrest.data.episode import ActionSpec, DataError, EpisodeDataset, NormStats
 from unrest.data.windows import PackedDataset
 from unrest.engine.checkpoint import check_module, load_model_document, load_module
 from unrest.files import (
+    DocumentError,
     atomic_write_bytes,
     atomic_write_json,
     exclusive_lock,
@@ -84,7 +85,7 @@ MAX_SPEC_INT = 1_000_000
 saved model spec: an edited document is refused before anything is built from it."""
 
 
-class RunDirError(RuntimeError):
+class RunDirError(DocumentError):
     """The run directory belongs to another configuration or lacks a finished stage."""
 
 

@@ -12,7 +12,15 @@ import pytest
 
 from tests.conftest import BOX_SPEC, random_dataset
 from unrest.data.io import save_dataset
-from unrest.files import atomic_write_json, finite_or_none
+from unrest.engine.checkpoint import load_model_document
+from unrest.files import (
+    CheckpointError,
+    DocumentError,
+    atomic_write_json,
+    finite_or_none,
+    read_json,
+)
+from unrest.runs import RunDirError, stage_summary
 
 
 @pytest.fixture(params=[0o022, 0o002, 0o077])
@@ -46,3 +54,24 @@ def test_json_documents_are_strict(tmp_path: Path, value: float) -> None:
     assert not (tmp_path / "doc.json").exists()
     atomic_write_json(tmp_path / "doc.json", finite_or_none({"share": [0.5, value]}))
     assert json.loads((tmp_path / "doc.json").read_text()) == {"share": [0.5, None]}
+
+
+def test_a_broken_document_is_a_document_error_and_a_checkpoints_a_checkpoint_error(
+    tmp_path: Path,
+) -> None:
+    # run.json and the other run documents are no checkpoints; a checkpoint's refusals, like
+    # the run directory's, are document errors still (the CLI's one error line catches those).
+    assert issubclass(CheckpointError, DocumentError) and issubclass(RunDirError, DocumentError)
+    (tmp_path / "run.json").write_text("{torn")
+    for path, message in ((tmp_path / "run.json", "not valid JSON"), (tmp_path / "x", "missing")):
+        with pytest.raises(DocumentError, match=message) as refused:
+            read_json(path)
+        assert type(refused.value) is DocumentError
+        with pytest.raises(CheckpointError, match=message):
+            read_json(path, CheckpointError)
+    with pytest.raises(DocumentError) as refused:
+        stage_summary(tmp_path, "policy")  # no done.json
+    assert not isinstance(refused.value, CheckpointError)
+    (tmp_path / "model.json").write_text("{torn")
+    with pytest.raises(CheckpointError, match="not valid JSON"):
+        load_model_document(tmp_path, "model")

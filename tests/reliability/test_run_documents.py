@@ -26,6 +26,11 @@ def edit(rel: str, change: Callable[[Any], Any]) -> Callable[[Path], None]:
     return apply
 
 
+def torn(rel: str) -> Callable[[Path], None]:
+    """Cut the document short: no longer JSON."""
+    return lambda run: (run / rel).write_text((run / rel).read_text()[:20])
+
+
 def at(keys: list[str], value: Any) -> Callable[[Any], Any]:
     """Set the value under ``keys`` (a callable: computed from the old value)."""
 
@@ -70,6 +75,8 @@ CASES: dict[str, tuple[Callable[[Path], None], str]] = {
     "run: config a list": (edit("run.json", at(["config"], [])), "config"),
     "run: unknown key": (edit("run.json", at(["config", "bogus"], 1)), "bogus"),
     "run: a list": (edit("run.json", lambda d: [d]), "expected a table"),
+    "run: torn": (torn("run.json"), "is not valid JSON"),
+    "run: missing": (lambda run: (run / "run.json").unlink(), "missing file"),
     "run: context 1e9": (edit("run.json", at(["config", "policy", "context"], 10**9)), "context"),
     "policy: context 1e9": (
         edit("policy/policy.json", at(["spec", "context"], 10**9)),
@@ -111,6 +118,7 @@ CASES: dict[str, tuple[Callable[[Path], None], str]] = {
         "span_return_std",
     ),
     "policy: spec a list": (edit("policy/policy.json", at(["spec"], [])), "spec"),
+    "policy: torn": (torn("policy/policy.json"), "is not valid JSON"),
     "policy: obs_dim 7": (edit("policy/policy.json", at(["spec", "obs_dim"], 7)), "embed_state"),
     "policy: discrete a string": (
         edit("policy/policy.json", at(["spec", "discrete"], "no")),

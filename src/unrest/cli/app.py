@@ -34,16 +34,13 @@ _DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EDQUOT}
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from unrest.data.episode import DataError
-    from unrest.engine.checkpoint import CheckpointError
     from unrest.evaluation.results import ResultsError
-    from unrest.files import LockedError, UnsafePathError
-    from unrest.runs import RunDirError
+    from unrest.files import DocumentError, LockedError, UnsafePathError
 
     return (
         ConfigError,
         DataError,
-        CheckpointError,
-        RunDirError,
+        DocumentError,  # and its kinds: CheckpointError, runs.RunDirError
         UnsafePathError,
         LockedError,
         ResultsError,

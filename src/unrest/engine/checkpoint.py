@@ -113,7 +113,7 @@ def tensor_shapes(path: Path) -> dict[str, list[int]]:
 def load_model_document(directory: Path, name: str) -> dict[str, Any]:
     """``NAME.json``: a table of this format with a ``spec`` table and an ``extra`` table."""
     path = directory / f"{name}.json"
-    doc = read_json(path)
+    doc = read_json(path, CheckpointError)
     if not isinstance(doc, dict):
         raise CheckpointError(f"{path}: not a checkpoint document")
     if doc.get("format_version") != FORMAT_VERSION:

@@ -116,7 +116,7 @@ class Checkpoints:
         pointer = self.root / "latest.json"
         if not pointer.is_file():
             return None
-        doc = read_json(pointer)
+        doc = read_json(pointer, CheckpointError)
         step = doc.get("step") if isinstance(doc, dict) else None
         if not isinstance(step, int) or isinstance(step, bool) or step < 1:
             raise CheckpointError(f"{pointer}: no valid step in {doc!r}")
@@ -128,7 +128,7 @@ class Checkpoints:
         for name in ("model.safetensors", "optimizer.safetensors", "state.json"):
             if not (directory / name).is_file():
                 raise CheckpointError(f"{pointer}: its checkpoint lacks {directory / name}")
-        state = read_json(directory / "state.json")
+        state = read_json(directory / "state.json", CheckpointError)
         loss = state.get("loss") if isinstance(state, dict) else None
         if not isinstance(state, dict) or state.get("step") != step:
             raise CheckpointError(f"{directory / 'state.json'} is not the state of step {step}")
@@ -181,7 +181,7 @@ class Checkpoints:
             return 0
         step, directory = found
         module.load_state_dict(load_tensors(directory / "model.safetensors", device))
-        state = read_json(directory / "state.json")
+        state = read_json(directory / "state.json", CheckpointError)
         _load_optimizer(
             opt, load_tensors(directory / "optimizer.safetensors", device), state["param_groups"]
         )

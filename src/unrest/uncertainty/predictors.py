@@ -284,7 +284,7 @@ MAX_DOCUMENT_INT = 1_000_000
 def predictor_document(directory: Path) -> Any:
     """``predictor.json``, its every value checked (type, range, finite); nothing loaded."""
     path = directory / "predictor.json"
-    doc = read_json(path)
+    doc = read_json(path, CheckpointError)
     kind = doc.get("kind") if isinstance(doc, dict) else None
     if kind not in _DOCUMENTS:
         raise CheckpointError(f"{path}: unknown predictor kind {kind!r}")
