@@ -36,16 +36,10 @@ from unrest.data.io import load_dataset, save_dataset
 from unrest.evaluation.evaluate import ExpertPolicy, evaluate_files, finished_episodes, run_policy
 from unrest.evaluation.jobs import PolicyRecipe
 from unrest.evaluation.statistics import interval, score_matrix
-from unrest.pipeline.benchmark import (
-    SCENARIOS,
-    TOWN_ENV,
-    TOWN_SETTINGS,
-    Suite,
-    evaluation_files,
-    reuse_stages,
-)
+from unrest.pipeline.benchmark import TOWN_ENV, evaluation_files, reuse_stages
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
+from unrest.pipeline.suites import SCENARIOS, TOWN_SETTINGS, Suite
 from unrest.threads import available_cores
 
 EXPERT = "expert"

@@ -80,25 +80,14 @@ def layer(name: str) -> int:
     return ROOT_LAYER if g == "unrest" else -1 if g == APART else LAYERS[g]
 
 
-def _is_type_checking(node: ast.If) -> bool:
-    test = node.test
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
-    )
-
-
-def imported(name: str, path: Path, known: set[str], type_checking: bool = True) -> set[str]:
-    """The unrest modules ``path`` imports anywhere (lazy imports included; those under ``if
-    TYPE_CHECKING:`` unless ``type_checking`` is False): for ``from a import b`` the module
-    ``a.b`` when it is one, else ``a``."""
+def imported(name: str, path: Path, known: set[str]) -> set[str]:
+    """The unrest modules ``path`` imports anywhere: at the top, in functions (lazy imports) and
+    under ``if TYPE_CHECKING:``; for ``from a import b`` the module ``a.b`` when it is one,
+    else ``a``."""
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found: set[str] = set()
 
     def visit(node: ast.AST) -> None:
-        if isinstance(node, ast.If) and not type_checking and _is_type_checking(node):
-            for child in node.orelse:
-                visit(child)
-            return
         if isinstance(node, ast.Import):
             found.update(a.name for a in node.names)
         elif isinstance(node, ast.ImportFrom):
@@ -148,12 +137,35 @@ def test_exceptions_are_still_needed() -> None:
     assert not set(EXCEPTIONS) - used, "an exception no module needs any more: remove it"
 
 
+def test_imports_are_found_at_the_top_in_functions_and_for_type_checking(tmp_path: Path) -> None:
+    (tmp_path / "m.py").write_text(
+        "from typing import TYPE_CHECKING\n"
+        "import unrest.files\n"
+        "from unrest.data import episode\n"
+        "from .windows import pack\n"
+        "if TYPE_CHECKING:\n"
+        "    from unrest.runs import RunDirError\n"
+        "def f():\n"
+        "    from unrest.config import ConfigError\n"
+    )
+    known = {"unrest.files", "unrest.data", "unrest.data.episode", "unrest.data.windows",
+             "unrest.runs", "unrest.config"}  # fmt: skip
+    assert imported("unrest.data.m", tmp_path / "m.py", known) == {
+        "unrest.files",
+        "unrest.data.episode",
+        "unrest.data.windows",
+        "unrest.runs",
+        "unrest.config",
+    }
+
+
 def test_no_circle_of_imports() -> None:
-    """No module reaches itself through the imports of others (lazy imports count: a function
-    that imports its caller's module is a circle in the design; type-only imports do not)."""
+    """No module reaches itself through the imports of others. Lazy imports count (a function
+    that imports its caller's module is a circle in the design), and so do type-only ones (two
+    modules that need each other's names belong together, or their shared names apart)."""
     mods = modules()
     known = set(mods)
-    graph = {n: imported(n, p, known, type_checking=False) & known for n, p in mods.items()}
+    graph = {n: imported(n, p, known) & known for n, p in mods.items()}
     circles = []
     # Tarjan's strongly connected components; a component of two or more modules is a circle.
     index: dict[str, int] = {}

@@ -15,10 +15,6 @@ from unrest.config import ConfigError, resolve_fit_config
 from unrest.config.options import check_seeds
 from unrest.evaluation.evaluate import ExpertPolicy, load_policy
 from unrest.pipeline.benchmark import (
-    ENTRIES,
-    SUITES,
-    TOWN_SETTINGS,
-    Entry,
     Scale,
     check_evaluation_seeds,
     entry_config,
@@ -32,6 +28,7 @@ from unrest.pipeline.benchmark import (
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
 from unrest.pipeline.stages import returns as returns_stage
+from unrest.pipeline.suites import ENTRIES, SUITES, TOWN_SETTINGS, Entry
 from unrest.pipeline.tables import EXPERT
 
 

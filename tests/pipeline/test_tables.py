@@ -7,7 +7,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
-from unrest.pipeline.benchmark import BASE_SWEEP, SUITES
+from unrest.pipeline.suites import BASE_SWEEP, SUITES
 from unrest.pipeline.tables import EXPERT, endings_table, markdown_table, paired_table, write_tables
 
 

@@ -18,15 +18,13 @@ import csv
 import io
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from unrest.evaluation.statistics import episode_scores, interval, paired_matrix, score_matrix
 from unrest.files import atomic_write_bytes, atomic_write_json
-
-if TYPE_CHECKING:
-    from unrest.pipeline.benchmark import Suite
+from unrest.pipeline.suites import Suite
 
 EXPERT = "Expert (autopilot)"
 REFERENCE = "UNREST"  # the entry every paired table subtracts from
