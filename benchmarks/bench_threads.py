@@ -1,4 +1,4 @@
-"""Issue 14: ``unrest demo`` wall time idle and beside one and two CPU-bound processes, with
+"""``unrest demo`` wall time idle and beside one and two CPU-bound processes, with
 torch's default threads ("before") and with the thread policy ("after"), in one run.
 
 Each measurement is ``unrest demo --out DIR --quiet`` in a fresh directory (an old one would
@@ -10,7 +10,7 @@ competitor is ``python -c 'while True: pass'``, started ``--settle`` seconds bef
 (so that the 1-minute load average sees it, as it sees a job already running) and killed
 after it. At each load before and after run back to back.
 
-Targets (issue 14), for the "after" side: idle <= 4 min; beside one competitor <= 2x idle.
+Targets for the "after" side: idle <= 4 min; beside one competitor <= 2x idle.
 Not part of ``make bench``: the full measurement runs six demos, an hour or more on a 2-core
 machine (the "before" demos beside competitors are the slow ones). ``--dry-run`` prints the
 plan and runs nothing.

@@ -1,4 +1,4 @@
-"""Issue 14 part 2: training throughput per core, and which CPU speed-ups pay.
+"""Training throughput per core, and which CPU speed-ups pay.
 
 Part 1, per model: ``unrest.pipeline.fit.fit`` (the product's stages, the one training loop)
 on a toy-junction dataset at the ``tiny`` and ``small`` presets, one thread, a few steps per

@@ -1,4 +1,4 @@
-"""Learning curves on the town (issue 11 part 2): driving score on the training scenario
+"""Learning curves on the town: driving score on the training scenario
 against optimiser steps, per method, preset and seed, and the cheapest budget at which BC
 reaches 80% of the autopilot's driving score.
 

@@ -4,8 +4,8 @@ really has.
 Why: torch's default is one thread per CPU of the machine, and its pool waits for its slowest
 thread at every op. When another process holds a core, that thread runs only in the slices
 the scheduler gives it, so every op stalls: a tiny training step took 0.26 s on 1 thread and
-3.2 s on 2 beside other jobs (benchmarks/README.md), and ``make demo`` 8.6x its idle time
-(issue 14). Small models have little to gain even on idle cores: most of their ops (LayerNorms,
+3.2 s on 2 beside other jobs (benchmarks/README.md), and ``make demo`` 8.6x its idle time.
+Small models have little to gain even on idle cores: most of their ops (LayerNorms,
 softmaxes, matmuls over 32-wide rows) last about as long as waking a second thread.
 
 The rule, first match wins:
@@ -19,8 +19,8 @@ The rule, first match wins:
    ``MAX_THREADS``: measured over ``SAMPLE_SECONDS`` from ``/proc/stat`` (the machine's busy
    CPU time less this process's own), else from the 1-minute load average less this process's
    own part. The sample comes first because the load average lags: a job that ended a minute
-   ago still reads as most of a busy core (issue 14's "after" demo chose 1 thread on an idle
-   machine for that reason).
+   ago still reads as most of a busy core (the thread benchmark's "after" demo chose 1 thread
+   on an idle machine for that reason: benchmarks/README.md, "Thread policy").
 
 This module imports only the standard library and torch, so any module may use it.
 """

@@ -43,7 +43,7 @@ def test_a_scale_replaces_the_suites_sizes_and_every_models_steps() -> None:
     assert config.marwil.train.steps == 300 and config.predictor.network_steps == 7
     assert config.policy.gpt.n_embd == 32  # the tiny preset
     assert scaled(paper, Scale()) == paper
-    assert (paper.eval_episodes, paper.side_eval_episodes) == (30, 10)  # issue 11
+    assert (paper.eval_episodes, paper.side_eval_episodes) == (30, 10)  # Table 1, the rest
     side = scaled(paper, Scale(side_eval_episodes=3))
     assert (side.eval_episodes, side.side_eval_episodes) == (30, 3)
 

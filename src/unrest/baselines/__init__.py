@@ -5,9 +5,9 @@ deterministic per step, CSV / TensorBoard logs), save safetensors + JSON with
 ``unrest.engine.checkpoint.save_model``, and act through ``BaselinePolicy``, a ``BatchPolicy``,
 so evaluation has one code path for every method.
 
-Why not d3rlpy: see the closing note of issue 4 (it pins gymnasium==1.0.0, has no discrete
-IQL, and trains with its own loop and optimisers and saves with torch.save / pickle, none of
-which fits a resumable run through our trainer with safetensors checkpoints).
+Why not d3rlpy: it pins gymnasium==1.0.0, has no discrete IQL, and trains with its own loop
+and optimisers and saves with torch.save / pickle, none of which fits a resumable run through
+our trainer with safetensors checkpoints.
 
 Files ``fit_baseline`` writes in ``out_dir``: ``METHOD.safetensors`` and ``METHOD.json``
 (spec, config, normalisation, action spec), ``logs/METHOD.csv``, ``tensorboard/METHOD/``,

@@ -121,7 +121,8 @@ SUITES = {
         scenarios=SCENARIOS, entries=ENTRIES,
     ),
     "paper": Suite(
-        # Issue 11: >= 30 episodes per scenario and seed for Table 1, >= 10 for the rest.
+        # 30 episodes per scenario and seed for Table 1, the headline comparison; 10 for the
+        # side tables, which drive the first 10 of the same routes.
         name="paper", collect_episodes=400, eval_episodes=30, side_eval_episodes=10,
         preset="paper",
         settings=(*TOWN_SETTINGS, *(f"{m}.train.max_steps=20000" for m in TRAINED_MODELS),
