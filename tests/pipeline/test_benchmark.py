@@ -16,11 +16,7 @@ from unrest.config import ConfigError, resolve_fit_config
 from unrest.config.options import check_seeds
 from unrest.evaluation.evaluate import ExpertPolicy, load_policy
 from unrest.pipeline.benchmark import (
-    ENTRIES,
     SUITE_FORMAT,
-    SUITES,
-    TOWN_SETTINGS,
-    Entry,
     Scale,
     check_evaluation_seeds,
     entry_config,
@@ -34,6 +30,7 @@ from unrest.pipeline.benchmark import (
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
 from unrest.pipeline.stages import returns as returns_stage
+from unrest.pipeline.suites import ENTRIES, SUITES, TOWN_SETTINGS, Entry
 from unrest.pipeline.tables import EXPERT
 from unrest.provenance import lock_sha256
 
@@ -49,7 +46,7 @@ def test_a_scale_replaces_the_suites_sizes_and_every_models_steps() -> None:
     assert config.marwil.train.steps == 300 and config.predictor.network_steps == 7
     assert config.policy.gpt.n_embd == 32  # the tiny preset
     assert scaled(paper, Scale()) == paper
-    assert (paper.eval_episodes, paper.side_eval_episodes) == (30, 10)  # issue 11
+    assert (paper.eval_episodes, paper.side_eval_episodes) == (30, 10)  # Table 1, the rest
     side = scaled(paper, Scale(side_eval_episodes=3))
     assert (side.eval_episodes, side.side_eval_episodes) == (30, 3)
 

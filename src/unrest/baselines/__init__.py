@@ -5,9 +5,9 @@ deterministic per step, CSV / TensorBoard logs), save safetensors + JSON with
 ``unrest.engine.checkpoint.save_model``, and act through ``BaselinePolicy``, a ``BatchPolicy``,
 so evaluation has one code path for every method.
 
-Why not d3rlpy: see the closing note of issue 4 (it pins gymnasium==1.0.0, has no discrete
-IQL, and trains with its own loop and optimisers and saves with torch.save / pickle, none of
-which fits a resumable run through our trainer with safetensors checkpoints).
+Why not d3rlpy: it pins gymnasium==1.0.0, has no discrete IQL, and trains with its own loop
+and optimisers and saves with torch.save / pickle, none of which fits a resumable run through
+our trainer with safetensors checkpoints.
 
 Files ``fit_baseline`` writes in ``out_dir``: ``METHOD.safetensors`` and ``METHOD.json``
 (spec, config, normalisation, action spec), ``logs/METHOD.csv``, ``tensorboard/METHOD/``,
@@ -26,6 +26,7 @@ from unrest.baselines.common import (
     BaselineModule,
     BaselinePolicy,
     TransitionSampler,
+    check_action_spec,
     transitions,
 )
 from unrest.baselines.cql import CQL
@@ -199,9 +200,5 @@ def load_baseline_policy(
     """The trained baseline in ``out_dir`` as a deterministic ``BatchPolicy`` for ``n_envs``
     envs."""
     module, doc = load_baseline_module(method, out_dir, device)
-    saved = ActionSpec.from_json(doc["spec"]["action_spec"])
-    if saved != action_spec:
-        raise CheckpointError(
-            f"{out_dir}: the model was trained for actions {saved}, not {action_spec}"
-        )
+    check_action_spec(doc["spec"]["action_spec"], action_spec, out_dir)
     return BaselinePolicy(module, norm, action_spec, n_envs, device, method)
