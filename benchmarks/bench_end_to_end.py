@@ -20,7 +20,7 @@ import torch
 from common import parser, report, set_threads, synthetic_dataset, write_result
 from unrest.config import resolve_fit_config
 from unrest.pipeline.fit import prepare_run, run_stage
-from unrest.runs import STAGES
+from unrest.methods import method_entry
 
 
 def run(method: str, preset: str, steps: int, dataset: Any, root: Path) -> dict[str, Any]:
@@ -34,7 +34,7 @@ def run(method: str, preset: str, steps: int, dataset: Any, root: Path) -> dict[
     ctx = prepare_run(cfg, dataset, root / method, progress=False)
     stage_s: dict[str, float] = {"prepare": time.perf_counter() - t0}
     summary = {}
-    for stage in STAGES[method]:
+    for stage in method_entry(method).stage_names:
         t1 = time.perf_counter()
         summary[stage] = run_stage(ctx, stage)
         stage_s[stage] = time.perf_counter() - t1

@@ -20,7 +20,7 @@ from unrest.config import GPTConfig, TrainConfig
 from unrest.data.windows import pack
 from unrest.engine.trainer import make_optimizer
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
-from unrest.pipeline.batches import random_windows, window_tensors
+from unrest.methods.batches import random_windows, window_tensors
 
 K = 5
 

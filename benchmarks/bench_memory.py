@@ -28,11 +28,11 @@ def child(transitions: int, label_steps: int, steps: int) -> dict[str, Any]:
     import torch
 
     import unrest.pipeline.fit as fit_mod
-    import unrest.pipeline.stages.returns as returns_stages
+    import unrest.methods.returns as returns_stages
     from common import synthetic_dataset
     from unrest.config import resolve_fit_config
     from unrest.data.windows import PackedDataset, history_index
-    from unrest.runs import STAGES
+    from unrest.methods import method_entry
 
     real_label = returns_stages.label_uncertainty
 
@@ -69,7 +69,7 @@ def child(transitions: int, label_steps: int, steps: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="unrest-mem-") as root:
         ctx = fit_mod.prepare_run(cfg, dataset, Path(root) / "run", progress=False)
         record["after_prepare_mb"] = peak_rss_mb()
-        for stage in STAGES["unrest"]:
+        for stage in method_entry("unrest").stage_names:
             t1 = time.perf_counter()
             fit_mod.run_stage(ctx, stage)
             record[f"after_{stage}_mb"] = peak_rss_mb()

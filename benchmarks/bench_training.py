@@ -45,7 +45,7 @@ from unrest.data.io import load_dataset
 from unrest.data.windows import PackedDataset, pack
 from unrest.engine.trainer import make_optimizer, warmup_scheduler
 from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
-from unrest.pipeline.batches import random_windows, window_tensors
+from unrest.methods.batches import random_windows, window_tensors
 from unrest.pipeline.fit import fit
 
 K, CONTEXT, MASK_PROB = 5, 10, 0.6

@@ -93,7 +93,7 @@ def evaluate_run(task: str, method: str, run: Path, seed: int, out: Path, episod
     # targets (ESPER's: its largest expected-return label at t = 0, the paper's test).
     if spec["target"] is not None and method == "dt":
         overrides["target_return"] = spec["target"]
-    from unrest.planning import load_batch_planner
+    from unrest.methods import load_batch_planner
     from unrest.runs import RunDirError
 
     try:

@@ -1,10 +1,9 @@
-"""The package's import direction: every module imports alone, none imports a higher layer, and
-no modules import each other in a circle.
-
-data <- models <- uncertainty (baselines beside it) <- runs <- planning <- evaluation <-
-pipeline <- cli, on a ground floor (version, files, config, the policy protocols and the one
-rollout loop) and the engine, which imports no stage; the envs stand apart, and nothing imports
-the package root.
+"""The package's import direction: every module imports alone, none imports a higher layer, and no
+modules import each other in a circle. data <- models <- uncertainty (baselines beside it) <-
+runs <- planning <- methods (the registry: each method's stages and policy loader) <-
+evaluation <- pipeline <- cli, on a ground floor (version, files, config, the policy protocols
+and the one rollout loop) and the engine, which imports no stage; the envs stand apart, and
+nothing imports the package root.
 """
 
 from __future__ import annotations
@@ -35,11 +34,12 @@ LAYERS: dict[str, int] = {
     "unrest.baselines": 4,  # beside uncertainty: neither imports the other
     "unrest.runs": 5,
     "unrest.planning": 6,
-    "unrest.evaluation": 7,
-    "unrest.pipeline": 8,
-    "unrest.cli": 9,
+    "unrest.methods": 7,  # the registry: every method's stages, policy loader, config section
+    "unrest.evaluation": 8,
+    "unrest.pipeline": 9,
+    "unrest.cli": 10,
 }
-ROOT_LAYER = 10  # the package root (``unrest.load_planner``): nothing imports it
+ROOT_LAYER = 11  # the package root (``unrest.load_planner``): nothing imports it
 
 # The envs stand apart: they import the ground floor only, and only the evaluation and the
 # layers above it (which roll policies out in them) import the envs.

@@ -20,7 +20,11 @@ the diagnostics and the evaluation read it through this module. Layout::
     RUN/doc/doc                  DoC's encoder, policy, energy, prior and value
     RUN/splt/splt                SPLT's encoders, policy and world transformers
 
-Layer: above ``data``, ``models`` and ``uncertainty``, below ``planning``.
+Layer: above ``data``, ``models`` and ``uncertainty``, below ``planning``. The module is
+method-agnostic: which stages a method has, in which order, and which part of the configuration
+each depends on live in the method's entry (``unrest.methods``, two layers up); the functions
+here take them as arguments (``stages``, ``stage_configs``, the ``FitConfig`` class that reads a
+run's ``run.json``), so the format of a run directory never depends on the list of methods.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import functools
 import hashlib
 import io
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -52,21 +57,6 @@ from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.uncertainty.predictors import predictor_document
 
 T = TypeVar("T")
-
-STAGES: dict[str, tuple[str, ...]] = {
-    "unrest": ("returns", "uncertainty", "policy", "truncated", "predictor"),
-    "dt": ("policy",),
-    "bc": ("policy",),
-    "marwil": ("baseline",),
-    "iql": ("baseline",),
-    "cql": ("baseline",),
-    "esper": ("esper", "policy"),
-    "act": ("act", "policy"),
-    "doc": ("doc",),
-    "splt": ("splt",),
-    "tt": ("tt",),
-}
-"""The stages of each method, in the order they run."""
 
 GLOBAL_TARGETS = "global_targets.npz"
 """In ``RUN/policy``: [T, 21] quantiles of the one-hot's global return at each timestep."""
@@ -118,14 +108,19 @@ def data_document(
 
 
 def check_run(
-    run_dir: Path, config: FitConfig, data_doc: dict[str, Any], stages: tuple[str, ...]
+    run_dir: Path,
+    config: FitConfig,
+    data_doc: dict[str, Any],
+    stage_configs: Mapping[str, dict[str, Any]],
+    stages: tuple[str, ...],
 ) -> None:
     """Every refusal of fitting ``stages`` of ``config`` into ``run_dir``, checked before
     anything is written, so that a refused command leaves the directory as it found it: another
     method's run, other data, a stage made with another configuration, an earlier stage that is
-    neither finished nor about to run, a stage directory that is a symbolic link."""
+    neither finished nor about to run, a stage directory that is a symbolic link.
+    ``stage_configs``: every stage of the method, in order, with its ``config.json``."""
     if (run_dir / "run.json").is_file():
-        found = run_config(run_dir).method
+        found = run_config(run_dir, type(config)).method
         if found != config.method:
             raise RunDirError(
                 f"{run_dir} holds a {found!r} run, not {config.method!r}; use a new --out directory"
@@ -134,10 +129,11 @@ def check_run(
         data_doc["norm"]
     ):
         raise RunDirError(f"{run_dir} was fitted on other data; use a new --out directory")
-    for stage in STAGES[config.method]:
-        check_stage_config(run_dir, config, stage)
+    for stage, expected in stage_configs.items():
+        check_stage_config(run_dir, stage, expected)
+    order = tuple(stage_configs)
     for stage in stages:
-        require_earlier(run_dir, config.method, stage, coming=stages[: stages.index(stage)])
+        require_earlier(run_dir, order, stage, coming=stages[: stages.index(stage)])
 
 
 def lock_run(run_dir: Path) -> contextlib.AbstractContextManager[None]:
@@ -201,12 +197,14 @@ def read_table(path: Path, fields: dict[str, type], optional: tuple[str, ...] = 
     return doc
 
 
-def run_config(run_dir: Path) -> FitConfig:
-    """The configuration a run was fitted with (every key checked as ``--config``'s are)."""
+def run_config(run_dir: Path, config_cls: type[FitConfig] = FitConfig) -> FitConfig:
+    """The configuration a run was fitted with (every key checked as ``--config``'s are);
+    ``config_cls``: ``FitConfig`` with the sections of methods from outside the package
+    (``unrest.methods.config_class``)."""
     path = Path(run_dir) / "run.json"
     doc = read_table(path, {"config": dict, "dataset": str})
     try:
-        return from_dict(FitConfig, doc["config"])
+        return from_dict(config_cls, doc["config"])
     except ConfigError as e:
         raise RunDirError(f"{path}: {e}") from None
 
@@ -245,44 +243,17 @@ def read_data_document(run_dir: Path) -> tuple[dict[str, Any], NormStats, Action
 # Stage bookkeeping
 
 
-def stage_config(config: FitConfig, stage: str) -> dict[str, Any]:
-    """The part of the configuration a stage's result depends on."""
-    full = to_dict(config)
-    common = {"method": config.method, "seed": config.seed}
-    parts: list[str] = {
-        "returns": ["returns"],
-        "uncertainty": ["returns", "segmentation"],
-        "policy": ["returns", "segmentation", "policy"]
-        if config.method == "unrest"
-        else [str(config.method), "policy"]
-        if config.method in ("esper", "act")
-        else ["policy"],
-        "truncated": ["truncated", "segmentation"]
-        if config.truncated.targets == "windows"
-        else ["returns", "truncated", "segmentation"],
-        "predictor": ["returns", "segmentation", "predictor"],
-        "baseline": [str(config.method)],
-        "esper": ["esper"],
-        "act": ["act"],
-        "doc": ["doc"],
-        "splt": ["splt"],
-        "tt": ["tt"],
-    }[stage]
-    return {**common, **{p: full[p] for p in parts}}
-
-
 def is_finished(run_dir: Path, stage: str) -> bool:
     return (Path(run_dir) / stage / "done.json").is_file()
 
 
-def fingerprint(run_dir: Path) -> str:
+def fingerprint(run_dir: Path, stages: tuple[str, ...]) -> str:
     """A SHA-256 of what a fitted run's policy is made of: run.json, data.json and every file
-    of its stages (weights, labels, tables), checkpoints and stage summaries left out, so that
-    a results file can tell whether it was made by these very weights."""
+    of its ``stages`` (weights, labels, tables), checkpoints and stage summaries left out, so
+    that a results file can tell whether it was made by these very weights."""
     run = Path(run_dir)
-    method = run_config(run).method
     files = [run / "run.json", run / "data.json"]
-    for stage in STAGES[method]:
+    for stage in stages:
         files += sorted(
             p
             for p in (run / stage).rglob("*")
@@ -305,32 +276,34 @@ def require_finished(run_dir: Path, stages: tuple[str, ...]) -> None:
         stage_summary(run_dir, stage)  # a table, or refused
 
 
-def require_earlier(run_dir: Path, method: str, stage: str, coming: tuple[str, ...] = ()) -> None:
-    """Refuse to run ``stage`` before the stages it reads are finished (or, ``coming``, will
-    have run before it in this command)."""
-    for earlier in STAGES[method][: STAGES[method].index(stage)]:
+def require_earlier(
+    run_dir: Path, order: tuple[str, ...], stage: str, coming: tuple[str, ...] = ()
+) -> None:
+    """Refuse to run ``stage`` before the stages ahead of it in ``order`` (its method's) are
+    finished (or, ``coming``, will have run before it in this command)."""
+    for earlier in order[: order.index(stage)]:
         if earlier not in coming and not is_finished(run_dir, earlier):
             raise RunDirError(f"stage {stage!r} needs stage {earlier!r} to be finished first")
 
 
-def check_stage_config(run_dir: Path, config: FitConfig, stage: str) -> None:
+def check_stage_config(run_dir: Path, stage: str, expected: dict[str, Any]) -> None:
     """Refuse a stage directory that is a symbolic link (its checkpoints are pruned) or that
-    was made with another configuration."""
+    was made with another configuration than ``expected`` (the stage's ``config.json``)."""
     directory = refuse_links(run_dir, run_dir / stage)
     config_path = directory / "config.json"
-    if config_path.is_file() and read_json(config_path) != _as_json(stage_config(config, stage)):
+    if config_path.is_file() and read_json(config_path) != _as_json(expected):
         raise RunDirError(
             f"{directory} was made with a different configuration; use a new --out "
             "directory or delete this stage to refit it"
         )
 
 
-def begin_stage(run_dir: Path, config: FitConfig, stage: str) -> bool:
-    """True when the stage must run; records the configuration it runs with."""
-    check_stage_config(run_dir, config, stage)
+def begin_stage(run_dir: Path, stage: str, expected: dict[str, Any]) -> bool:
+    """True when the stage must run; records the configuration it runs with (``expected``)."""
+    check_stage_config(run_dir, stage, expected)
     config_path = run_dir / stage / "config.json"
     if not config_path.is_file():
-        atomic_write_json(config_path, stage_config(config, stage))
+        atomic_write_json(config_path, expected)
     return not is_finished(run_dir, stage)
 
 
@@ -428,15 +401,18 @@ MODEL_DOCUMENTS: dict[str, tuple[tuple[str, type, type], ...]] = {
 """Per stage, the models it saves: name, spec class, module class (``check_documents``)."""
 
 
-def check_documents(run_dir: Path) -> FitConfig:
-    """Every document of a run checked before anything is loaded from it (its configuration;
-    ``run.json``, ``data.json``, each finished stage's ``done.json``, each saved model's spec
-    against the header of its weights, the predictor's document): an edited run is refused
-    with one line naming the file and the key, not met by a traceback or an allocation."""
+def check_documents(
+    run_dir: Path, stages: tuple[str, ...], config_cls: type[FitConfig] = FitConfig
+) -> FitConfig:
+    """Every document of a run of a method with these ``stages`` checked before anything is
+    loaded from it (its configuration, read as ``config_cls``; ``run.json``, ``data.json``, each
+    finished stage's ``done.json``, each saved model's spec against the header of its weights,
+    the predictor's document): an edited run is refused with one line naming the file and the
+    key, not met by a traceback or an allocation."""
     run = Path(run_dir)
-    config = run_config(run)
+    config = run_config(run, config_cls)
     _, norm, action = read_data_document(run)
-    for stage in STAGES[config.method]:
+    for stage in stages:
         if not is_finished(run, stage):
             continue
         stage_summary(run, stage)

@@ -16,7 +16,7 @@ from unrest.data.windows import (
     unscale_actions,
     window_index,
 )
-from unrest.pipeline.batches import random_windows, truncated_targets
+from unrest.methods.batches import random_windows, truncated_targets
 
 
 def loop_returns(rewards: np.ndarray, discount: float) -> np.ndarray:

@@ -18,8 +18,8 @@ from unrest.data.episode import EpisodeDataset
 from unrest.data.io import save_dataset
 from unrest.evaluation import report
 from unrest.files import read_json
+from unrest.methods import load_planner
 from unrest.pipeline.fit import fit
-from unrest.planning import load_planner
 from unrest.runs import load_npz
 
 PNG = b"\x89PNG\r\n\x1a\n"

@@ -14,6 +14,7 @@ import pytest
 from unrest.config import ConfigError, resolve_fit_config
 from unrest.config.options import check_seeds
 from unrest.evaluation.evaluate import ExpertPolicy, load_policy
+from unrest.methods import returns as returns_stage
 from unrest.pipeline.benchmark import (
     ENTRIES,
     SUITES,
@@ -31,7 +32,6 @@ from unrest.pipeline.benchmark import (
 )
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
-from unrest.pipeline.stages import returns as returns_stage
 from unrest.pipeline.tables import EXPERT
 
 

@@ -13,9 +13,9 @@ import torch
 
 from unrest.config import PRESETS, resolve_fit_config
 from unrest.data.windows import QUANTILE_LEVELS, pack, timestep_quantiles
+from unrest.methods import load_batch_planner
 from unrest.pipeline.benchmark import ENTRIES
 from unrest.pipeline.fit import fit
-from unrest.planning import load_batch_planner
 from unrest.runs import RunDirError, load_decision_model, load_npz
 from unrest.uncertainty.predictors import KNNPredictor, leave_one_out_flags
 from unrest.uncertainty.segment import hold_coverage, span_statistics, typical_reset_span

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tests.reliability.conftest import invoke
-from unrest.planning import load_planner
+from unrest.methods import load_planner
 
 DISCRETE_TOY = "unrest-test/DiscreteToy-v0"
 

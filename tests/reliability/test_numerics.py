@@ -10,8 +10,8 @@ import pytest
 
 from unrest.config import resolve_fit_config
 from unrest.data.episode import ActionSpec, Episode, EpisodeDataset
+from unrest.methods import load_batch_planner
 from unrest.pipeline.fit import fit
-from unrest.planning import load_batch_planner
 from unrest.runs import load_npz
 
 

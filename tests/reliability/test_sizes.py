@@ -10,7 +10,7 @@ import pytest
 from tests.reliability.conftest import FIT_DT, TINY_UNREST, invoke
 from unrest.config import ConfigError, resolve_fit_config
 from unrest.config.memory import check_fits, estimates
-from unrest.runs import STAGES
+from unrest.methods import method_entry
 
 
 @pytest.mark.parametrize(
@@ -40,7 +40,7 @@ def test_a_size_that_cannot_fit_is_refused_before_training(
 def test_the_estimate_grows_with_each_size_and_the_tiny_preset_fits() -> None:
     def total(**sets: str) -> int:
         config = resolve_fit_config("tiny", None, [f"{k}={v}" for k, v in sets.items()])
-        stages = STAGES[config.method]
+        stages = method_entry(config.method).stage_names
         return sum(e.total for e in estimates(config, stages, obs_dim=6, act_dim=1))
 
     base = total()
@@ -53,7 +53,8 @@ def test_the_estimate_grows_with_each_size_and_the_tiny_preset_fits() -> None:
     ]:
         assert total(**{key: str(value)}) > base, key
     config = resolve_fit_config("tiny", None, [])
-    check_fits(config, STAGES["unrest"], 6, 1, available=2**30)  # a GiB is plenty
+    check_fits(config, method_entry("unrest").stage_names, 6, 1, available=2**30)  # a GiB is plenty
     with pytest.raises(ConfigError, match=r"more than the 0\.0 GiB available"):
-        check_fits(config, STAGES["unrest"], 6, 1, available=1024)
-    check_fits(config, STAGES["unrest"], 6, 1, available=None)  # memory unknown: no check
+        check_fits(config, method_entry("unrest").stage_names, 6, 1, available=1024)
+    unrest_stages = method_entry("unrest").stage_names
+    check_fits(config, unrest_stages, 6, 1, available=None)  # memory unknown: no check

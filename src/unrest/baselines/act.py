@@ -16,7 +16,7 @@ action is worth on average, not what happened after it:
    ``lambda_ = None``): A_t = Q(s_t, a_t) - V(s_t), every step of the data.
 3. Policy: a decision transformer with A_t as step t's conditioning token in place of
    R_t; here the DT of ``unrest.models.decision`` with condition ``return_to_go``, trained on
-   the A_t labels by ``unrest.pipeline.stages.policy``.
+   the A_t labels by ``unrest.methods.policy``.
 4. Test-time target (the code's ``InSampleMaxCommand``, its default ``command_type``): an
    MLP c(s) fitted by expectile regression (0.98) to the data's A at s, an in-sample maximum
    of the advantage that the data's actions reach at s; at every step the planner conditions

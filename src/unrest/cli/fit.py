@@ -59,15 +59,21 @@ def _resolve(
                 node = node.get(part) if isinstance(node, dict) else None
             if value is not None and node is not None and node != value:
                 raise ConfigError(f"--set {text}: {'.'.join(path)} is set by {flag}; use {flag}")
+    # The methods load torch and every model: imported here, so that --help stays quick.
+    from unrest.methods import config_class, method_entry
+
     per_model = [f"{m}.train.steps={steps}" for m in TRAINED_MODELS]
-    return resolve_fit_config(
+    resolved = resolve_fit_config(
         preset,
         config,
         [*(assignments or []), *(per_model if steps else [])],
+        config_class(),
         method=method,
         seed=seed,
         device=device,
     )
+    method_entry(resolved.method)  # an unregistered method is refused before any data is read
+    return resolved
 
 
 def _fit_stages(
@@ -84,13 +90,13 @@ def _fit_stages(
     quiet: bool,
     data_options: tuple[list[str] | None, str | None, str | None],
 ) -> None:
+    from unrest.methods import method_entry
     from unrest.pipeline.fit import open_run, run_stage
-    from unrest.runs import STAGES
 
     cfg = _resolve(method, preset, config, assignments, seed, device, steps)
     dataset = load_data(data, *data_options)
     with open_run(cfg, dataset, out, progress=not quiet, stages=stages) as ctx:
-        for stage in stages or STAGES[cfg.method]:
+        for stage in stages or method_entry(cfg.method).stage_names:
             summary = run_stage(ctx, stage)
             typer.echo(f"{stage}: done  {json.dumps(summary, default=str)[:300]}")
 

@@ -18,7 +18,7 @@ import json
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from unrest.config.baselines import (
     ActConfig,
@@ -54,7 +54,9 @@ from unrest.config.stages import (
     TruncatedReturnConfig,
 )
 
-Method = Literal["unrest", "dt", "bc", "marwil", "iql", "cql", "esper", "act", "doc", "splt", "tt"]
+Method = str
+"""A method's name, as registered in ``unrest.methods`` (the one list of methods): the config
+cannot know the methods registered above it, so the registry refuses an unknown name."""
 # The FitConfig sections holding a trained model's ``train: TrainConfig``.
 TRAINED_MODELS = (
     "returns",
@@ -178,9 +180,12 @@ def resolve_fit_config(
     preset: str = "paper",
     config_file: Path | None = None,
     assignments: Iterable[str] = (),
+    config_cls: type[FitConfig] = FitConfig,
     **top_level: Any,
 ) -> FitConfig:
-    """Defaults <- preset <- config file <- ``--set`` assignments <- explicit flags."""
+    """Defaults <- preset <- config file <- ``--set`` assignments <- explicit flags;
+    ``config_cls``: ``FitConfig`` with the sections of methods registered from outside the
+    package (``unrest.methods.config_class``)."""
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
     overrides: dict[str, Any] = dict(PRESETS[preset])
@@ -197,7 +202,7 @@ def resolve_fit_config(
     for text in assignments:
         overrides = deep_update(overrides, parse_assignment(text))
     overrides = deep_update(overrides, {k: v for k, v in top_level.items() if v is not None})
-    return merge(FitConfig(), overrides)
+    return merge(config_cls(), overrides)
 
 
 __all__ = [

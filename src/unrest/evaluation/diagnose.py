@@ -44,12 +44,12 @@ from unrest.data.windows import (
 from unrest.engine.inference import inference, resolve_device
 from unrest.envs import envs_per_process
 from unrest.evaluation.jobs import make_envs
+from unrest.methods import checked_run, load_batch_planner
 from unrest.models.decision import DecisionTransformer
-from unrest.planning import load_batch_planner
+from unrest.planning import BatchPlanner
 from unrest.rollout import Step, lockstep
 from unrest.runs import (
     RunDirError,
-    check_documents,
     global_condition,
     is_finished,
     load_decision_model,
@@ -179,11 +179,14 @@ def rollout_conditions(
     guided = True
     n_envs = min(episodes, 8, envs_per_process(env_id) or 8)
     try:
-        planner = load_batch_planner(run, n_envs=n_envs)
+        policy = load_batch_planner(run, n_envs=n_envs)
     except RunDirError as e:  # a policy that never saw the dummy token: roll it out unguided
         if "without dummy tokens" not in str(e):
             raise
-        planner, guided = load_batch_planner(run, n_envs=n_envs, guided=False), False
+        policy, guided = load_batch_planner(run, n_envs=n_envs, guided=False), False
+    if not isinstance(policy, BatchPlanner):
+        raise RunDirError(f"{run}: its method's policy is not a decision model's planner")
+    planner = policy
     steps: dict[int, list[Step]] = {}
     envs = make_envs(env_id, planner.n, env_kwargs)
     try:
@@ -250,7 +253,7 @@ def diagnose(
     windows: int = 2000,
 ) -> dict[str, Any]:
     run = Path(run)
-    config = check_documents(run)
+    config, _ = checked_run(run)
     data_doc, norm, _ = read_data_document(run)
     packed = pack(dataset, norm)
     policy = load_decision_model(run / "policy", "policy", torch.device("cpu"))

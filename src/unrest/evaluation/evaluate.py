@@ -25,14 +25,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 import unrest.envs
-from unrest.baselines import BASELINE_CONFIGS, load_baseline_policy
-from unrest.baselines.common import BaselinePolicy
-from unrest.baselines.doc import DocPolicy, load_doc_policy
-from unrest.baselines.splt_planner import load_splt_policy
-from unrest.baselines.tt import load_tt_policy
 from unrest.config import check_seeds
 from unrest.data.episode import DataError, action_spec_from_space, space_from_action_spec
-from unrest.engine.inference import resolve_device
 from unrest.evaluation.jobs import Job, PolicyRecipe, Setting, freeze, make_envs, run_group
 from unrest.evaluation.ray_executor import check_ray_address, run_on_ray
 from unrest.evaluation.results import (
@@ -45,50 +39,12 @@ from unrest.evaluation.results import (
 )
 from unrest.evaluation.workers import run_in_workers
 from unrest.files import atomic_write_json, exclusive_lock
-from unrest.planning import BatchPlanner, load_batch_planner
+from unrest.methods import check_fitted, load_policy, read_run
 from unrest.rollout import BatchPolicy, EpisodePolicies, Policy
-from unrest.runs import (
-    RunDirError,
-    check_documents,
-    fingerprint,
-    read_data_document,
-    require_finished,
-    run_config,
-)
+from unrest.runs import RunDirError, fingerprint, read_data_document
 
 EXPERT_SEED_OFFSET = 1_000_003
 """The expert of episode ``i`` is seeded ``seed + i + EXPERT_SEED_OFFSET``, apart from the env."""
-
-
-def load_policy(
-    run_dir: str | Path, n_envs: int = 1, device: str = "cpu", **overrides: Any
-) -> BatchPlanner | BaselinePolicy | DocPolicy | BatchPolicy:
-    """The batched policy of any fitted run: the planner of UNREST, DT, BC and ESPER runs, the
-    policy of a baseline (MARWIL, IQL, CQL) run, DoC's value-chosen latent policy, SPLT's planner;
-    ``overrides`` apply to planners and to DoC (``deterministic``, ``n_samples``)."""
-    run = Path(run_dir)
-    method = run_config(run).method
-    if method == "splt":
-        require_finished(run, ("splt",))
-        _, norm, spec = read_data_document(run)
-        return load_splt_policy(
-            run / "splt", norm, spec, n_envs, resolve_device(device), **overrides
-        )
-    if method == "doc":
-        require_finished(run, ("doc",))
-        _, norm, spec = read_data_document(run)
-        return load_doc_policy(run / "doc", norm, spec, n_envs, resolve_device(device), **overrides)
-    if method == "tt":  # overrides: beam, horizon, expand
-        require_finished(run, ("tt",))
-        _, norm, spec = read_data_document(run)
-        return load_tt_policy(run / "tt", norm, spec, n_envs, resolve_device(device), **overrides)
-    if method not in BASELINE_CONFIGS:
-        return load_batch_planner(run, n_envs, device, **overrides)
-    require_finished(run, ("baseline",))
-    _, norm, spec = read_data_document(run)
-    return load_baseline_policy(
-        method, run / "baseline", norm, spec, n_envs, resolve_device(device)
-    )
 
 
 @dataclass(frozen=True)
@@ -100,15 +56,17 @@ class RunPolicy:
     overrides: tuple[tuple[str, Any], ...] = ()
 
     def __call__(self, env_id: str, envs: Sequence[gym.Env], seed: int) -> BatchPolicy:
+        # ``check_env`` checked the run's documents before the first episode.
         return load_policy(
-            self.run_dir, n_envs=len(envs), device=self.device, **dict(self.overrides)
+            self.run_dir, len(envs), self.device, checked=True, **dict(self.overrides)
         )
 
     def check_env(self, env: gym.Env) -> None:
-        """Refuse (``RunDirError``), before any episode, an env whose observation or action
-        space is not the run's data's: the policy would meet a broadcast error at its first
-        step, or step a Box env with Discrete actions."""
-        check_documents(self.run_dir)
+        """Refuse (``RunDirError``), before any episode, a run that is not fully fitted or whose
+        documents are not sound (``methods.check_fitted``), and an env whose observation or
+        action space is not the run's data's: the policy would meet a broadcast error at its
+        first step, or step a Box env with Discrete actions."""
+        check_fitted(self.run_dir)
         doc, _, spec = read_data_document(self.run_dir)
         obs, act = env.observation_space, env.action_space
         obs_ok = isinstance(obs, gym.spaces.Box) and obs.shape == (doc["obs_dim"],)
@@ -134,7 +92,7 @@ class RunPolicy:
         return {
             "kind": "run",
             "run": str(self.run_dir),
-            "weights_sha256": fingerprint(self.run_dir),
+            "weights_sha256": fingerprint(self.run_dir, read_run(self.run_dir)[1].stage_names),
             "planner": dict(self.overrides),
         }
 

@@ -70,8 +70,8 @@ from unrest.evaluation.figures.rollouts import (
     rollout_trace,
 )
 from unrest.evaluation.figures.sensitivity import plot_sensitivity, read_sensitivity
+from unrest.methods import checked_run
 from unrest.runs import (
-    check_documents,
     is_finished,
     read_data_document,
     read_source,
@@ -239,7 +239,7 @@ def build_report(
     """
     directory = Path(directory)
     if (directory / "run.json").is_file():  # one run: an edited document is an error, not a note
-        check_documents(directory)
+        checked_run(directory)
     out = directory / "figures"
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []

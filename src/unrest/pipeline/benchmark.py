@@ -44,11 +44,12 @@ from unrest.evaluation.evaluate import (
 )
 from unrest.evaluation.jobs import PolicyRecipe, Setting, freeze
 from unrest.files import atomic_write_json
+from unrest.methods import method_entry
+from unrest.methods.returns import LABEL_KEY
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
-from unrest.pipeline.stages.returns import LABEL_KEY
 from unrest.pipeline.tables import EXPERT, write_tables
-from unrest.runs import STAGES, is_finished, stage_config
+from unrest.runs import is_finished
 from unrest.threads import available_cores
 
 TOWN_ENV = "unrest/Town-v0"
@@ -293,13 +294,13 @@ def entry_config(suite: Suite, entry: Entry, seed: int) -> FitConfig:
 def reuse_stages(base_run: Path, run: Path, base: FitConfig, config: FitConfig) -> None:
     """Copy the base run's finished stages whose configuration this run shares, and the base's
     u_t labels where only the segmentation differs (the uncertainty stage uses them only
-    beside the ensembles they came from: ``unrest.pipeline.stages.returns.LABEL_KEY``)."""
-    for stage in STAGES[config.method]:
-        src = base_run / stage
+    beside the ensembles they came from: ``unrest.methods.returns.LABEL_KEY``)."""
+    for step in method_entry(config.method).stages:
+        stage, src = step.name, base_run / step.name
         if (run / stage).exists() or not is_finished(base_run, stage):
             continue
         # A stage's configuration covers the stages it depends on, so equality is enough.
-        if stage_config(base, stage) == stage_config(config, stage):
+        if step.config(base) == step.config(config):
             shutil.copytree(src, run / stage)
         elif stage == "uncertainty" and (src / LABEL_KEY).is_file():
             (run / stage).mkdir(parents=True)

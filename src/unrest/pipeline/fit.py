@@ -1,16 +1,11 @@
 """``unrest fit``: every stage of a method, resumable, each writing its config and artifacts.
 
-Stages by method (each in its own sub-directory of the run directory):
-
-* unrest: ``returns`` (ensembles A and S) -> ``uncertainty`` (u_t and segmentation) ->
-  ``policy`` (decision transformer) -> ``truncated`` (R^h predictor) -> ``predictor`` (u_psi)
-* dt: ``policy`` on the global return-to-go;  bc: ``policy`` with no return token.
-* esper: ``esper`` (clusters and expected-return labels, ``unrest.baselines.esper``) ->
-  ``policy``, a DT on those labels in place of the return-to-go.
-* act: ``act`` (critic, advantage labels and advantage target, ``unrest.baselines.act``) ->
-  ``policy``, a DT on the advantages in place of the return-to-go.
-* doc: ``doc`` (Dichotomy of Control's networks in one training, ``unrest.baselines.doc``).
-* splt: ``splt`` (latent policy and world transformers, ``unrest.baselines.splt``).
+A method's stages, in order, are its registry entry's (``unrest.methods``): UNREST's
+``returns`` (ensembles A and S) -> ``uncertainty`` (u_t and segmentation) -> ``policy``
+(decision transformer) -> ``truncated`` (R^h predictor) -> ``predictor`` (u_psi); DT's and BC's
+``policy``; ESPER's ``esper`` -> ``policy`` and ACT's ``act`` -> ``policy`` (a DT on their
+labels); MARWIL's, IQL's and CQL's ``baseline``; DoC's ``doc``, SPLT's ``splt``, TT's ``tt``.
+Each stage runs in its own sub-directory of the run directory.
 
 A stage is finished when its ``done.json`` exists; re-running ``fit`` skips finished stages
 and resumes an unfinished one from its last checkpoint. A stage refuses to continue in a
@@ -21,25 +16,17 @@ from __future__ import annotations
 
 import contextlib
 import logging
-from collections.abc import Callable, Iterator
-from dataclasses import replace
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from unrest.baselines import BASELINE_CONFIGS
-from unrest.config import ConfigError, FitConfig
+from unrest.config import FitConfig
 from unrest.config.memory import check_fits
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, pack
 from unrest.engine.inference import available_memory, resolve_device
-from unrest.engine.trainer import derived_steps
-from unrest.pipeline.stages.baselines import stage_baseline, stage_labels, stage_trained
-from unrest.pipeline.stages.context import FitContext
-from unrest.pipeline.stages.planning import stage_predictor, stage_truncated
-from unrest.pipeline.stages.policy import stage_policy
-from unrest.pipeline.stages.returns import stage_returns, stage_uncertainty
+from unrest.methods import FitContext, MethodEntry, method_entry
 from unrest.runs import (
-    STAGES,
     begin_stage,
     check_run,
     data_document,
@@ -53,53 +40,10 @@ from unrest.runs import (
 log = logging.getLogger("unrest")
 
 
-_STAGE_FUNCS: dict[str, Callable[[FitContext], dict[str, Any]]] = {
-    "returns": stage_returns,
-    "uncertainty": stage_uncertainty,
-    "policy": stage_policy,
-    "truncated": stage_truncated,
-    "predictor": stage_predictor,
-    "baseline": stage_baseline,
-    "esper": stage_labels,
-    "act": stage_labels,
-    "doc": stage_trained,
-    "splt": stage_trained,
-    "tt": stage_trained,
-}
-
-
-# ---------------------------------------------------------------------------------------------
-
-
 def training_plan(config: FitConfig, n_samples: int) -> dict[str, tuple[int, int]]:
     """Per stage of the method, its optimiser steps and what the epoch rule alone would give
     (the two differ where ``max_steps`` caps it)."""
-    trained = {
-        "returns": config.returns.train,
-        "policy": config.policy.train,
-        "truncated": config.truncated.train,
-    }
-    if config.method in BASELINE_CONFIGS:
-        trained["baseline"] = getattr(config, config.method).train
-    if config.method == "esper":  # each of its two trainings (clusters, labels)
-        trained["esper"] = config.esper.train
-    if config.method == "act":  # each of its two trainings (critic, advantage target)
-        trained["act"] = config.act.train
-    if config.method == "doc":
-        trained["doc"] = config.doc.train
-    if config.method == "splt":
-        trained["splt"] = config.splt.train
-    if config.method == "tt":
-        trained["tt"] = config.tt.train
-    plan = {
-        stage: (derived_steps(cfg, n_samples), derived_steps(replace(cfg, max_steps=0), n_samples))
-        for stage, cfg in trained.items()
-        if stage in STAGES[config.method]
-    }
-    if "predictor" in STAGES[config.method]:
-        steps = config.predictor.network_steps
-        plan["predictor"] = (steps, steps)
-    return plan
+    return method_entry(config.method).training_plan(config, n_samples)
 
 
 def _log_plan(config: FitConfig, n_samples: int) -> None:
@@ -115,19 +59,26 @@ def _log_plan(config: FitConfig, n_samples: int) -> None:
     )
 
 
-def _checked(
-    config: FitConfig, dataset: EpisodeDataset, run_dir: Path, stages: tuple[str, ...] | None
-) -> tuple[PackedDataset, dict[str, Any]]:
-    """The packed data and ``data.json`` of a run, once every refusal has been checked."""
-    order = STAGES[config.method]
+@contextlib.contextmanager
+def _fitting(
+    config: FitConfig,
+    dataset: EpisodeDataset,
+    run_dir: Path,
+    progress: bool,
+    stages: tuple[str, ...] | None,
+    lock: bool,
+) -> Iterator[FitContext]:
+    """The context of fitting ``stages`` of the run, once every refusal has been checked: the
+    data is packed once, the run directory checked before anything is written (so a refused
+    command leaves it as it was, not even a lock file), and with ``lock`` checked again under
+    the directory's lock, in case another command changed it meanwhile."""
+    entry = method_entry(config.method)
     for stage in stages or ():
-        if stage not in order:
-            raise ConfigError(
-                f"method {config.method!r} has no stage {stage!r}; its stages: {', '.join(order)}"
-            )
+        entry.stage(stage)  # a stage the method lacks is refused, naming its stages
+    todo = stages or entry.stage_names
     check_fits(
         config,
-        stages or order,
+        todo,
         dataset.obs_dim,
         dataset.action_spec.model_dim,
         available_memory(resolve_device(config.device)),
@@ -135,8 +86,13 @@ def _checked(
     norm = dataset.norm_stats()
     packed = pack(dataset, norm)
     doc = data_document(dataset, norm, packed)
-    check_run(run_dir, config, doc, stages or order)
-    return packed, doc
+    check_run(run_dir, config, doc, entry.stage_configs(config), todo)
+    with lock_run(run_dir) if lock else contextlib.nullcontext():
+        if lock:
+            check_run(run_dir, config, doc, entry.stage_configs(config), todo)
+        _log_plan(config, packed.n_steps)
+        write_run_documents(run_dir, config, dataset.name, doc, (dataset.source, dataset.env_id))
+        yield _context(config, dataset, run_dir, packed, progress)
 
 
 def _context(
@@ -161,11 +117,9 @@ def prepare_run(
 ) -> FitContext:
     """Check that ``stages`` (default: every stage of the method) may run in ``run_dir``, and
     only then write ``run.json`` and ``data.json``; pack the data for the stages and log the
-    training plan."""
-    packed, doc = _checked(config, dataset, run_dir, stages)
-    _log_plan(config, packed.n_steps)
-    write_run_documents(run_dir, config, dataset.name, doc, (dataset.source, dataset.env_id))
-    return _context(config, dataset, run_dir, packed, progress)
+    training plan. No lock is held: ``open_run`` holds one."""
+    with _fitting(config, dataset, run_dir, progress, stages, lock=False) as ctx:
+        return ctx
 
 
 @contextlib.contextmanager
@@ -177,20 +131,19 @@ def open_run(
     stages: tuple[str, ...] | None = None,
 ) -> Iterator[FitContext]:
     """``prepare_run`` holding the run directory's lock for the block, so that a second
-    command on the directory fails at once, naming this one. The checks run before the lock
-    is taken, so that a refused command creates nothing (not even the lock file), and again
-    under it, in case another command changed the directory meanwhile."""
-    _checked(config, dataset, run_dir, stages)
-    with lock_run(run_dir):
-        yield prepare_run(config, dataset, run_dir, progress, stages)
+    command on the directory fails at once, naming this one."""
+    with _fitting(config, dataset, run_dir, progress, stages, lock=True) as ctx:
+        yield ctx
 
 
 def run_stage(ctx: FitContext, stage: str) -> dict[str, Any]:
     """Run one stage unless finished; returns its ``done.json`` summary."""
-    require_earlier(ctx.run_dir, ctx.config.method, stage)
-    if begin_stage(ctx.run_dir, ctx.config, stage):
+    entry: MethodEntry = method_entry(ctx.config.method)
+    step = entry.stage(stage)
+    require_earlier(ctx.run_dir, entry.stage_names, stage)
+    if begin_stage(ctx.run_dir, stage, step.config(ctx.config)):
         log.info("stage %s: running", stage)
-        summary = _STAGE_FUNCS[stage](ctx)
+        summary = step.run(ctx)
         finish_stage(ctx.run_dir, stage, summary)
     return stage_summary(ctx.run_dir, stage)
 
@@ -200,4 +153,4 @@ def fit(
 ) -> dict[str, dict[str, Any]]:
     """Run every stage of ``config.method``; finished stages are skipped."""
     with open_run(config, dataset, run_dir, progress) as ctx:
-        return {stage: run_stage(ctx, stage) for stage in STAGES[config.method]}
+        return {stage: run_stage(ctx, stage) for stage in method_entry(config.method).stage_names}

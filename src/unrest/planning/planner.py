@@ -46,6 +46,7 @@ from unrest.data.windows import unscale_actions
 from unrest.engine.inference import inference
 from unrest.models.decision import DecisionTransformer
 from unrest.models.return_model import ReturnTransformer
+from unrest.rollout import BatchPolicy
 from unrest.uncertainty.predictors import UncertaintyPredictor
 
 
@@ -331,27 +332,36 @@ class BatchPlanner:
 
 
 class Planner:
-    """One environment: ``reset(target_return=None)``, then ``act(observation, reward)``."""
+    """One environment's policy from the batched policy of one row (a ``BatchPlanner``, or any
+    method's ``BatchPolicy``): ``reset(target_return=None)``, then ``act(observation,
+    reward)``."""
 
-    def __init__(self, batch: BatchPlanner) -> None:
-        if batch.n != 1:
-            raise ValueError("Planner wraps a BatchPlanner of one environment")
+    def __init__(self, batch: BatchPolicy) -> None:
+        if getattr(batch, "n", 1) != 1:
+            raise ValueError("Planner wraps the batched policy of one environment")
         self.batch = batch
 
     @property
     def method(self) -> str:
-        return self.batch.method
+        """What acts: the planner's conditioning mode, a baseline's method ("" if unknown)."""
+        return str(getattr(self.batch, "method", ""))
 
-    def reset(self, target_return: float | None = None) -> None:
-        self.batch.reset(target_return=target_return)
+    def reset(self, target_return: float | None = None, seed: int | None = None) -> None:
+        """Start an episode; ``seed``: its env seed, for a policy that draws per episode;
+        ``target_return``: a planner's global target (a policy that takes none refuses one)."""
+        seeds = None if seed is None else np.array([seed])
+        if target_return is None:
+            self.batch.reset(seeds=seeds)
+        else:
+            self.batch.reset(seeds=seeds, target_return=target_return)  # type: ignore[call-arg]
 
     def act(self, observation: np.ndarray, reward: float = 0.0) -> Any:
-        action = self.batch.act(np.asarray(observation)[None], np.array([reward]))
-        return int(action[0]) if self.batch.spec.is_discrete else action[0]
+        action = self.batch.act(np.asarray(observation)[None], np.array([reward]))[0]
+        return action.item() if np.ndim(action) == 0 else action  # a discrete action as an int
 
     @property
     def info(self) -> dict[str, Any]:
-        """The last step: u, uncertain flag, h, R^h target, global target."""
+        """The last step: u, uncertain flag, h, R^h target, global target (a planner's)."""
         return {
             k: (v[0].item() if hasattr(v[0], "item") else v[0]) for k, v in self.batch.info.items()
         }

@@ -25,7 +25,7 @@ from unrest.evaluation.figures.style import (
     save,
     shade,
 )
-from unrest.planning import load_planner
+from unrest.methods import load_planner
 from unrest.rollout import Step, lockstep
 from unrest.uncertainty.segment import uncertain_parts
 

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict, replace
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -11,22 +12,19 @@ import torch
 from unrest.data.windows import timestep_quantiles
 from unrest.engine.checkpoint import save_model
 from unrest.engine.trainer import clear_checkpoints, train
-from unrest.models.decision import Condition, DecisionSpec, DecisionTransformer
-from unrest.pipeline.batches import (
+from unrest.methods.batches import (
     StepLabels,
     random_windows,
     to_tensor,
     window_tensors,
 )
-from unrest.pipeline.stages.context import FitContext, model_extra
+from unrest.methods.context import FitContext, model_extra
+from unrest.models.decision import Condition, DecisionSpec, DecisionTransformer
 from unrest.runs import (
     GLOBAL_TARGETS,
     global_condition,
-    load_act_labels,
-    load_esper_labels,
     load_labels,
     save_npz,
-    stage_summary,
 )
 from unrest.uncertainty.segment import (
     span_statistics,
@@ -34,26 +32,14 @@ from unrest.uncertainty.segment import (
 )
 
 
-def policy_condition(method: str) -> Condition:
-    conditions = {
-        "unrest": "segmented",
-        "dt": "return_to_go",
-        "bc": "none",
-        "esper": "return_to_go",
-        "act": "return_to_go",
-    }
-    return conditions[method]  # type: ignore[return-value]
-
-
-def label_scale(ctx: FitContext) -> float:
-    """What DT's condition token is divided by: the data's return scale, or for ACT the scale
-    of its advantage labels (``unrest.baselines.act``)."""
-    if ctx.config.method == "act":
-        return float(stage_summary(ctx.run_dir, "act")["label_scale"])
+def return_scale(ctx: FitContext) -> float:
+    """What a return condition token is divided by: the data's return scale."""
     return ctx.packed.norm.return_scale
 
 
-def decision_spec(ctx: FitContext, condition: Condition, labels: StepLabels) -> DecisionSpec:
+def decision_spec(
+    ctx: FitContext, condition: Condition, labels: StepLabels, scale: float
+) -> DecisionSpec:
     p, horizon = ctx.config.policy, ctx.config.segmentation.horizon
     segmented: dict[str, Any] = {}
     if condition == "segmented":
@@ -79,23 +65,28 @@ def decision_spec(ctx: FitContext, condition: Condition, labels: StepLabels) -> 
         return_bins=p.return_bins,
         global_return_low=float(labels.global_condition.min()),
         global_return_high=float(labels.global_condition.max()),
-        return_scale=label_scale(ctx),
+        return_scale=scale,
         **segmented,
     )
 
 
-def step_labels(ctx: FitContext) -> StepLabels:
+def condition_labels(ctx: FitContext, condition: np.ndarray) -> StepLabels:
+    """Labels of a policy conditioned on one per-step return (R_t for DT, a method's own
+    label in its place)."""
+    return StepLabels(ctx.packed.returns(ctx.config.returns.discount), condition, condition)
+
+
+def return_labels(ctx: FitContext) -> StepLabels:
+    """DT's and BC's labels: the global return-to-go R_t (BC reads none of it)."""
+    return condition_labels(ctx, ctx.packed.returns(1.0))
+
+
+def segmented_labels(ctx: FitContext) -> StepLabels:
+    """UNREST's labels: the certain chunks' spans and truncated returns (stage 2), and the
+    global return its one-hot encodes."""
     global_return = ctx.packed.returns(1.0)
     discounted = ctx.packed.returns(ctx.config.returns.discount)
     p = ctx.config.policy
-    if ctx.config.method == "esper":  # the expected-return labels stand in for R_t
-        expected = load_esper_labels(ctx.run_dir)["expected_return"]
-        return StepLabels(discounted, expected, expected)
-    if ctx.config.method == "act":  # the advantage A_t of each step stands in for R_t
-        advantage = load_act_labels(ctx.run_dir)["advantage"]
-        return StepLabels(discounted, advantage, advantage)
-    if ctx.config.method != "unrest":
-        return StepLabels(discounted, global_return, global_return)
     labels = load_labels(ctx.run_dir)
     weight = None
     if p.uncertain_weighting == "advantage":
@@ -172,18 +163,29 @@ def train_decision_model(
     return {"steps": result.steps, "final_loss": result.final_loss, "seconds": result.seconds}
 
 
-def stage_policy(ctx: FitContext) -> dict[str, Any]:
-    labels = step_labels(ctx)
-    spec = decision_spec(ctx, policy_condition(ctx.config.method), labels)
-    if spec.use_global_return:
-        # Where training data is dense at each timestep: the planner's default one-hot target.
-        table = timestep_quantiles(labels.global_condition, ctx.packed.timestep)
-        save_npz(ctx.stage_dir("policy") / GLOBAL_TARGETS, {"quantiles": table})
-    summary = {"policy": train_decision_model(ctx, spec, labels, "policy")}
-    if ctx.config.method == "unrest" and ctx.config.policy.uncertain_policy == "separate_bc":
-        bc_spec = replace(spec, condition="none", use_global_return=False)
-        in_uncertain = load_labels(ctx.run_dir)["in_uncertain_part"]
-        summary["policy_uncertain"] = train_decision_model(
-            ctx, bc_spec, labels, "policy_uncertain", step_filter=in_uncertain
-        )
-    return summary
+@dataclass(frozen=True)
+class PolicyStage:
+    """Stage 3 of a method whose policy is a decision model: ``condition`` is what the model
+    reads beside states and actions, ``labels`` gives the per-step labels it learns from, and
+    ``scale`` what its condition token is divided by."""
+
+    condition: Condition
+    labels: Callable[[FitContext], StepLabels]
+    scale: Callable[[FitContext], float] = return_scale
+
+    def __call__(self, ctx: FitContext) -> dict[str, Any]:
+        labels = self.labels(ctx)
+        spec = decision_spec(ctx, self.condition, labels, self.scale(ctx))
+        if spec.use_global_return:
+            # Where training data is dense at each timestep: the planner's default target.
+            table = timestep_quantiles(labels.global_condition, ctx.packed.timestep)
+            save_npz(ctx.stage_dir("policy") / GLOBAL_TARGETS, {"quantiles": table})
+        summary = {"policy": train_decision_model(ctx, spec, labels, "policy")}
+        separate = ctx.config.policy.uncertain_policy == "separate_bc"
+        if self.condition == "segmented" and separate:
+            bc_spec = replace(spec, condition="none", use_global_return=False)
+            in_uncertain = load_labels(ctx.run_dir)["in_uncertain_part"]
+            summary["policy_uncertain"] = train_decision_model(
+                ctx, bc_spec, labels, "policy_uncertain", step_filter=in_uncertain
+            )
+        return summary

@@ -14,13 +14,13 @@ import torch
 from unrest.engine.checkpoint import save_model
 from unrest.engine.trainer import clear_checkpoints, train
 from unrest.files import atomic_write_json, read_json
-from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
-from unrest.pipeline.batches import (
+from unrest.methods.batches import (
     random_windows,
     to_tensor,
     window_tensors,
 )
-from unrest.pipeline.stages.context import FitContext, model_extra
+from unrest.methods.context import FitContext, model_extra
+from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.runs import (
     load_npz,
     load_return_model,

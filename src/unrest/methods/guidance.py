@@ -11,14 +11,14 @@ import torch
 
 from unrest.engine.checkpoint import save_model
 from unrest.engine.trainer import clear_checkpoints, train
-from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
-from unrest.pipeline.batches import (
+from unrest.methods.batches import (
     random_windows,
     to_tensor,
     truncated_targets,
     window_tensors,
 )
-from unrest.pipeline.stages.context import FitContext, model_extra
+from unrest.methods.context import FitContext, model_extra
+from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.runs import (
     RunDirError,
     load_labels,
