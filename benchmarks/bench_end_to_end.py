@@ -19,8 +19,8 @@ import torch
 
 from common import parser, report, set_threads, synthetic_dataset, write_result
 from unrest.config import resolve_fit_config
-from unrest.pipeline.fit import prepare_run, run_stage
 from unrest.methods import method_entry
+from unrest.pipeline.fit import prepare_run, run_stage
 
 
 def run(method: str, preset: str, steps: int, dataset: Any, root: Path) -> dict[str, Any]:

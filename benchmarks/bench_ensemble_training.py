@@ -19,8 +19,8 @@ from common import parser, report, set_threads, synthetic_dataset, write_result
 from unrest.config import GPTConfig, TrainConfig
 from unrest.data.windows import pack
 from unrest.engine.trainer import make_optimizer
-from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.methods.batches import random_windows, window_tensors
+from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 
 K = 5
 

@@ -27,8 +27,8 @@ def child(transitions: int, label_steps: int, steps: int) -> dict[str, Any]:
     import numpy as np
     import torch
 
-    import unrest.pipeline.fit as fit_mod
     import unrest.methods.returns as returns_stages
+    import unrest.pipeline.fit as fit_mod
     from common import synthetic_dataset
     from unrest.config import resolve_fit_config
     from unrest.data.windows import PackedDataset, history_index

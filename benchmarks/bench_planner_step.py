@@ -62,7 +62,6 @@ def planners(gpt: GPTConfig, n_states: int, uncertain_share: float) -> dict[str,
     cfg = PlannerConfig()
     return {
         "unrest": BatchPlanner(
-            "unrest",
             unrest_policy,
             norm,
             spec,
@@ -71,7 +70,7 @@ def planners(gpt: GPTConfig, n_states: int, uncertain_share: float) -> dict[str,
             truncated=truncated,
             predictor=probe,
         ),
-        "dt": BatchPlanner("dt", dt_policy, norm, spec, cfg, default_target=50.0),
+        "dt": BatchPlanner(dt_policy, norm, spec, cfg, default_target=50.0),
         "predictor_backend": getattr(probe, "backend", "kdtree"),
         "predictor_build_s": build_s,
         "eps": probe.eps,

@@ -44,8 +44,8 @@ from unrest.config import TRAINED_MODELS, GPTConfig, resolve_fit_config
 from unrest.data.io import load_dataset
 from unrest.data.windows import PackedDataset, pack
 from unrest.engine.trainer import make_optimizer, warmup_scheduler
-from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.methods.batches import random_windows, window_tensors
+from unrest.models.return_model import ReturnModelSpec, ReturnTransformer
 from unrest.pipeline.fit import fit
 
 K, CONTEXT, MASK_PROB = 5, 10, 0.6

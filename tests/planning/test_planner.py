@@ -122,7 +122,6 @@ def make_planner(
     # Algorithm 1 as the paper writes it; the tests of our deviations set them explicitly.
     cfg = replace(PlannerConfig(max_history=3, eta=0.7, **ALGORITHM_1), **config)
     return BatchPlanner(
-        method,
         make_policy({"unrest": "segmented", "dt": "return_to_go", "bc": "none"}[method], discrete),
         NORM,
         DISCRETE if discrete else BOX,
@@ -335,7 +334,6 @@ def test_bc_planner_acts_without_returns() -> None:
 def test_an_unrest_planner_needs_its_models() -> None:
     with pytest.raises(ValueError):
         BatchPlanner(
-            "unrest",
             make_policy(),
             NORM,
             BOX,
@@ -345,7 +343,7 @@ def test_an_unrest_planner_needs_its_models() -> None:
             truncated=make_truncated(),
         )
     with pytest.raises(ValueError):
-        BatchPlanner("unrest", make_policy(), NORM, BOX, PlannerConfig(guided=False), 1.0)
+        BatchPlanner(make_policy(), NORM, BOX, PlannerConfig(guided=False), 1.0)
 
 
 def test_history_never_exceeds_max_history_plus_one() -> None:
@@ -474,7 +472,6 @@ def test_separate_uncertain_policy_acts_only_at_uncertain_steps() -> None:
             model.head.weight.zero_()
             model.head.bias.fill_(float(np.arctanh(value)))
     batch = BatchPlanner(
-        "unrest",
         main,
         NORM,
         BOX,

@@ -70,12 +70,11 @@ from unrest.evaluation.figures.rollouts import (
     rollout_trace,
 )
 from unrest.evaluation.figures.sensitivity import plot_sensitivity, read_sensitivity
-from unrest.methods import checked_run
+from unrest.methods import checked_run, read_run
 from unrest.runs import (
     is_finished,
     read_data_document,
     read_source,
-    run_config,
 )
 
 __all__ = [
@@ -268,7 +267,7 @@ def build_report(
         slug = _slug(directory, run_dir)
         name = slug.rstrip("_") or run_dir.name
         try:
-            method = run_config(run_dir).method
+            method = read_run(run_dir)[0].method
         except Exception as e:
             notes.append(f"{name}: skipped, cannot read run.json: {e}")
             continue

@@ -43,10 +43,14 @@ from unrest.uncertainty.predictors import load_predictor
 
 @dataclass(frozen=True)
 class PlannerLoader:
-    """The planner of a run whose ``policy`` stage saved a decision model; ``mode`` is how
-    ``BatchPlanner`` conditions it (Algorithm 1, a return-to-go, nothing, an advantage)."""
+    """The planner of a run whose ``policy`` stage saved a decision model; ``guidance``: load
+    UNREST's truncated-return model, u_psi and the uncertain parts' policy (stages 4-5);
+    ``advantage``: ACT's advantage target c(s) in place of a return-to-go; ``esper``: start
+    from ESPER's largest label rather than the data's highest episode return."""
 
-    mode: str
+    guidance: bool = False
+    advantage: bool = False
+    esper: bool = False
 
     def __call__(
         self,
@@ -60,7 +64,7 @@ class PlannerLoader:
         planner_cfg = merge(config.planner, overrides) if overrides else config.planner
         data_doc, norm, spec = read_data_document(run)
         policy = load_decision_model(run / "policy", "policy", device)
-        guided = self.mode == "unrest" and planner_cfg.guided
+        guided = self.guidance and planner_cfg.guided
         if guided and not policy.spec.dummy_trained:
             raise RunDirError(
                 f"{run}: its policy was trained without dummy tokens (fixed-horizon segmentation, "
@@ -82,7 +86,7 @@ class PlannerLoader:
         # part lasts c steps past its last uncertain step), 1 for flags of whole parts.
         fallback = config.segmentation.min_uncertain if config.predictor.target == "step" else 1
         default_hold = fallback
-        if self.mode == "unrest":
+        if self.guidance:
             truncated = load_return_model(run / "truncated", "truncated", device)
             if planner_cfg.guided:
                 predictor = load_predictor(run / "predictor")
@@ -90,16 +94,15 @@ class PlannerLoader:
             if (run / "policy" / "policy_uncertain.json").is_file():
                 uncertain_policy = load_decision_model(run / "policy", "policy_uncertain", device)
         advantage_target = None
-        if self.mode == "act":
+        if self.advantage:
             _, command = load_act(run / "act", device)
             advantage_target = AdvantageTarget(command, norm.return_scale)
         default_target = (
             summary_number(run, "esper", "default_target")
-            if config.method == "esper"
+            if self.esper
             else data_doc["max_episode_return"]
         )
         return BatchPlanner(
-            self.mode,
             policy,
             norm,
             spec,
@@ -165,15 +168,13 @@ UNREST = register(
                 train=lambda c: c.predictor.network_steps,
             ),
         ),
-        PlannerLoader("unrest"),
+        PlannerLoader(guidance=True),
     )
 )
 DT = register(
-    MethodEntry("dt", (_policy("return_to_go", return_labels, ("policy",)),), PlannerLoader("dt"))
+    MethodEntry("dt", (_policy("return_to_go", return_labels, ("policy",)),), PlannerLoader())
 )
-BC = register(
-    MethodEntry("bc", (_policy("none", return_labels, ("policy",)),), PlannerLoader("bc"))
-)
+BC = register(MethodEntry("bc", (_policy("none", return_labels, ("policy",)),), PlannerLoader()))
 ESPER = register(
     MethodEntry(
         "esper",
@@ -185,7 +186,7 @@ ESPER = register(
             ),
             _policy("return_to_go", esper_labels, ("esper", "policy")),
         ),
-        PlannerLoader("dt"),
+        PlannerLoader(esper=True),
         EsperConfig,
     )
 )  # fmt: skip
@@ -197,7 +198,7 @@ ACT = register(
             Stage("act", LabelStage("act", "act", fit_act), ("act",), train=lambda c: c.act.train),
             _policy("return_to_go", act_labels, ("act", "policy"), scale=act_scale),
         ),
-        PlannerLoader("act"),
+        PlannerLoader(advantage=True),
         ActConfig,
     )
 )

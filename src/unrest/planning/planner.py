@@ -12,7 +12,9 @@ Per environment and step t, given the reward r_{t-1} of the previous action:
 
 DT runs use step 1 only (the global return-to-go is its condition); BC runs none; ACT runs
 condition on an advantage target, c(s_t) of its predictor at every step (or a given target held
-constant), never counted down. The same ``reset`` / ``act`` interface serves all of them, so
+constant), never counted down. The planner tells them apart by what its policy reads
+(``DecisionSpec.condition``: segmented, a return-to-go, none) and by the advantage target it is
+given, never by a method's name. The same ``reset`` / ``act`` interface serves all of them, so
 evaluation has one code path.
 
 Where we differ from Algorithm 1 as written, so that every condition the policy reads at test
@@ -105,7 +107,6 @@ class BatchPlanner:
 
     def __init__(
         self,
-        method: str,
         policy: DecisionTransformer,
         norm: NormStats,
         action_spec: ActionSpec,
@@ -122,14 +123,16 @@ class BatchPlanner:
         """``global_targets`` [T, 21]: quantiles of the data's global returns per timestep (the
         one-hot's ``quantile`` target); ``default_hold``: the dummy-token hold the fit
         calibrated (``hold_uncertain=0``); ``advantage_target``: ACT's c(s), normalised states
-        [N, obs_dim] -> advantage targets [N]."""
-        if method == "act" and advantage_target is None:
-            raise ValueError("an ACT planner needs its advantage target c(s)")
-        if method == "unrest" and truncated is None:
+        [N, obs_dim] -> advantage targets [N], in place of a return-to-go."""
+        condition = policy.spec.condition
+        self.segmented = condition == "segmented"  # Algorithm 1, steps 1-4
+        if advantage_target is not None and condition != "return_to_go":
+            raise ValueError("an advantage target stands in for a return-to-go condition")
+        if self.segmented and truncated is None:
             raise ValueError("an UNREST planner needs the truncated-return predictor")
-        if method == "unrest" and config.guided and predictor is None:
+        if self.segmented and config.guided and predictor is None:
             raise ValueError("guided planning needs an uncertainty predictor")
-        if method == "unrest" and config.guided and not policy.spec.dummy_trained:
+        if self.segmented and config.guided and not policy.spec.dummy_trained:
             raise ValueError(
                 "this policy was trained without dummy tokens (fixed-horizon segmentation, or no "
                 "uncertain step in its data), so guided planning would feed it an embedding it "
@@ -144,7 +147,7 @@ class BatchPlanner:
         for model in (policy, truncated, uncertain_policy):
             if model is not None:
                 model.eval()  # a planner only infers; ``inference`` then skips its mode walk
-        self.method, self.policy, self.norm, self.spec = method, policy, norm, action_spec
+        self.policy, self.norm, self.spec = policy, norm, action_spec
         self.config, self.truncated, self.predictor = config, truncated, predictor
         self.uncertain_policy, self.advantage_target = uncertain_policy, advantage_target
         self.horizon = policy.spec.horizon
@@ -260,7 +263,7 @@ class BatchPlanner:
             one_hot_target = np.where(self.countdown, self.global_target, from_table)
         uncertain = np.zeros(self.n, bool)
         score = np.zeros(self.n)
-        if self.method == "unrest":
+        if self.segmented:
             if self.config.guided:
                 assert self.predictor is not None
                 score = self.predictor.score(states)
@@ -290,9 +293,9 @@ class BatchPlanner:
             self.history.returns[rows, pos] = np.where(uncertain, 0.0, target)
             self.was_uncertain = uncertain
         else:
-            returns = self.global_target if self.method == "dt" else np.zeros(self.n)
-            if self.method == "act":
-                assert self.advantage_target is not None
+            conditioned = self.policy.spec.condition == "return_to_go"
+            returns = self.global_target if conditioned else np.zeros(self.n)
+            if self.advantage_target is not None:
                 given = ~np.isnan(self.fixed_target)
                 returns = self.fixed_target if given.all() else self.advantage_target(states)
                 returns = np.where(given, self.fixed_target, returns)
@@ -322,7 +325,7 @@ class BatchPlanner:
             "uncertain": uncertain,
             "h": cond_span,
             "span_target": np.where(uncertain, np.nan, self.span_target)
-            if self.method == "unrest"
+            if self.segmented
             else np.full(self.n, np.nan),
             "global_target": self.global_target.copy(),
             "global_condition": np.asarray(one_hot_target, dtype=np.float64).copy(),
@@ -340,11 +343,6 @@ class Planner:
         if getattr(batch, "n", 1) != 1:
             raise ValueError("Planner wraps the batched policy of one environment")
         self.batch = batch
-
-    @property
-    def method(self) -> str:
-        """What acts: the planner's conditioning mode, a baseline's method ("" if unknown)."""
-        return str(getattr(self.batch, "method", ""))
 
     def reset(self, target_return: float | None = None, seed: int | None = None) -> None:
         """Start an episode; ``seed``: its env seed, for a policy that draws per episode;
