@@ -13,11 +13,13 @@ from unrest.methods import method_entry, registered
 
 # Every registered method with a config section of its own (unrest, dt and bc share the
 # stages' sections), so that a new method joins the contract by joining the registry.
-CONFIGS = {m: method_entry(m).config for m in registered() if method_entry(m).config is not None}
+# Read at collection, so that a method a test registers for a while does not join them.
+METHODS = registered()
+CONFIGS = {m: method_entry(m).config for m in METHODS if method_entry(m).config is not None}
 
 
 def test_every_baseline_has_a_config_section() -> None:
-    assert set(CONFIGS) == set(registered()) - {"unrest", "dt", "bc"}
+    assert set(CONFIGS) == set(METHODS) - {"unrest", "dt", "bc"}
     hints = typing.get_type_hints(FitConfig)
     sections = {f.name for f in dataclasses.fields(FitConfig)}
     assert all(m in sections and hints[m] is cls for m, cls in CONFIGS.items())

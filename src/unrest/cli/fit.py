@@ -26,11 +26,11 @@ from unrest.cli.options import (
     load_data,
 )
 from unrest.config import (
-    TRAINED_MODELS,
     ConfigError,
     FitConfig,
     parse_assignment,
     resolve_fit_config,
+    trained_sections,
 )
 
 
@@ -43,13 +43,18 @@ def _resolve(
     device: str | None,
     steps: int | None,
 ) -> FitConfig:
+    # The methods load torch and every model: imported here, so that --help stays quick.
+    from unrest.methods import config_class
+
+    cls = config_class(method)  # refuses a method nobody registered, before any data is read
+    trained = trained_sections(cls)
     # A flag's value lands after every --set: a --set of the same key to another value would
     # be dropped without a word, so it is refused, naming the flag.
     flags: dict[tuple[str, ...], tuple[str, Any]] = {
         ("method",): ("--method", method),
         ("seed",): ("--seed", seed),
         ("device",): ("--device", device),
-        **{(m, "train", "steps"): ("--steps", steps) for m in TRAINED_MODELS},
+        **{(m, "train", "steps"): ("--steps", steps) for m in trained},
     }
     for text in assignments or []:
         parsed = parse_assignment(text)
@@ -59,21 +64,16 @@ def _resolve(
                 node = node.get(part) if isinstance(node, dict) else None
             if value is not None and node is not None and node != value:
                 raise ConfigError(f"--set {text}: {'.'.join(path)} is set by {flag}; use {flag}")
-    # The methods load torch and every model: imported here, so that --help stays quick.
-    from unrest.methods import config_class, method_entry
-
-    per_model = [f"{m}.train.steps={steps}" for m in TRAINED_MODELS]
-    resolved = resolve_fit_config(
+    per_model = [f"{m}.train.steps={steps}" for m in trained]
+    return resolve_fit_config(
         preset,
         config,
         [*(assignments or []), *(per_model if steps else [])],
-        config_class(),
+        cls,
         method=method,
         seed=seed,
         device=device,
     )
-    method_entry(resolved.method)  # an unregistered method is refused before any data is read
-    return resolved
 
 
 def _fit_stages(

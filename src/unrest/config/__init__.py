@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -57,20 +57,6 @@ from unrest.config.stages import (
 Method = str
 """A method's name, as registered in ``unrest.methods`` (the one list of methods): the config
 cannot know the methods registered above it, so the registry refuses an unknown name."""
-# The FitConfig sections holding a trained model's ``train: TrainConfig``.
-TRAINED_MODELS = (
-    "returns",
-    "policy",
-    "truncated",
-    "marwil",
-    "iql",
-    "cql",
-    "esper",
-    "act",
-    "doc",
-    "splt",
-    "tt",
-)
 
 
 @dataclass(frozen=True)
@@ -104,6 +90,22 @@ class FitConfig:
     doc: DocConfig = option(DocConfig(), "Dichotomy of Control's latent, prior, value and policy")
     splt: SpltConfig = option(SpltConfig(), "SPLT's latent transformers and planner")
     tt: TtConfig = option(TtConfig(), "Trajectory Transformer's sequence model and beam search")
+
+
+def trained_sections(config_cls: type[FitConfig] = FitConfig) -> tuple[str, ...]:
+    """The sections of ``config_cls`` holding a trained model's ``train: TrainConfig`` (what
+    ``--steps`` sets), in field order; ``config_cls``: ``FitConfig`` or a method's own class
+    (``unrest.methods.config_class``)."""
+    defaults = config_cls()
+    return tuple(
+        f.name
+        for f in fields(config_cls)
+        if isinstance(getattr(getattr(defaults, f.name), "train", None), TrainConfig)
+    )
+
+
+TRAINED_MODELS = trained_sections()
+"""The FitConfig sections holding a trained model's ``train: TrainConfig``."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -236,5 +238,6 @@ __all__ = [
     "parse_assignment",
     "resolve_fit_config",
     "to_dict",
+    "trained_sections",
     "validate",
 ]

@@ -10,9 +10,9 @@ A ``MethodEntry`` holds everything that differs between methods:
 * its policy loader: a fitted run -> a ``BatchPolicy`` for N envs (``PolicyLoader``);
 * its config class, where it has a section of its own (``marwil``: ``--set marwil.beta=0.5``).
   The built-in methods' sections are ``FitConfig``'s fields; a method registered from outside
-  the package brings its class, and ``config_class()`` is ``FitConfig`` grown by a section of
-  that name, so that ``--set METHOD.key=value``, ``--config`` and ``run.json`` treat it as they
-  treat the built-in ones.
+  the package brings its class, and ``config_class(METHOD)`` is ``FitConfig`` grown by a
+  section of that name, so that ``--set METHOD.key=value``, ``--config`` and ``run.json`` treat
+  it as they treat the built-in ones.
 
 ``unrest.methods`` registers the built-in methods on import; ``register`` adds another one (a
 test's toy method, a method of your own: docs/extending.md).
@@ -41,7 +41,7 @@ from unrest.engine.trainer import derived_steps
 from unrest.methods.context import FitContext
 from unrest.planning.planner import Planner
 from unrest.rollout import BatchPolicy
-from unrest.runs import RunDirError, check_documents, require_finished, run_config
+from unrest.runs import RunDirError, check_documents, read_table, require_finished, run_config
 
 Sections = tuple[str, ...] | Callable[[FitConfig], tuple[str, ...]]
 """The ``FitConfig`` sections a stage's result depends on, fixed or read off the config."""
@@ -169,22 +169,20 @@ def registered() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
-def config_class() -> type[FitConfig]:
-    """``FitConfig`` with a section for every registered method that brings a config class
-    ``FitConfig`` lacks (itself while there is none)."""
-    extra = tuple(
-        (e.name, e.config)
-        for e in _REGISTRY.values()
-        if e.config is not None and e.name not in _BUILT_IN_SECTIONS
-    )
-    return _with_sections(extra)
+def config_class(method: str) -> type[FitConfig]:
+    """The configuration class of a run of ``method``: ``FitConfig``, grown by the method's own
+    section where it brings a config class ``FitConfig`` lacks. Only the run's own method adds
+    its section, so that a method registered in one process leaves the ``run.json`` of every
+    other method's runs as it was."""
+    entry = method_entry(method)
+    if entry.config is None or entry.name in _BUILT_IN_SECTIONS:
+        return FitConfig
+    return _with_section(entry.name, entry.config)
 
 
 @functools.cache
-def _with_sections(extra: tuple[tuple[str, type], ...]) -> type[FitConfig]:
-    if not extra:
-        return FitConfig
-    added = [(name, cls, option(cls(), f"the {name} method's settings")) for name, cls in extra]
+def _with_section(name: str, cls: type) -> type[FitConfig]:
+    added = [(name, cls, option(cls(), f"the {name} method's settings"))]
     return dataclasses.make_dataclass("FitConfig", added, bases=(FitConfig,), frozen=True)
 
 
@@ -193,12 +191,17 @@ def _with_sections(extra: tuple[tuple[str, type], ...]) -> type[FitConfig]:
 
 
 def read_run(run_dir: str | Path) -> tuple[FitConfig, MethodEntry]:
-    """A run's configuration (``run.json``, every registered section known) and its method."""
-    config = run_config(Path(run_dir), config_class())
+    """A run's configuration (``run.json``, read with its method's ``config_class``) and the
+    entry of its method (``RunDirError`` for a method nobody registered)."""
+    path = Path(run_dir) / "run.json"
+    method = read_table(path, {"config": dict, "dataset": str})["config"].get("method")
     try:
-        return config, method_entry(config.method)
+        entry = method_entry(method) if isinstance(method, str) else None
     except ConfigError as e:
-        raise RunDirError(f"{Path(run_dir) / 'run.json'}: {e}") from None
+        raise RunDirError(f"{path}: {e}") from None
+    if entry is None:
+        raise RunDirError(f"{path}: config.method: {method!r:.60} is not a method's name")
+    return run_config(Path(run_dir), config_class(entry.name)), entry
 
 
 def checked_run(run_dir: str | Path) -> tuple[FitConfig, MethodEntry]:
