@@ -1,1 +1,2 @@
-"""The stages of ``unrest fit`` and the ``unrest demo`` job, above every model package."""
+"""``unrest fit`` (running a method's stages, ``unrest.methods``), the collection of datasets,
+the ``unrest demo`` job and the benchmark, above every model package."""
