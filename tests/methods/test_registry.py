@@ -19,9 +19,12 @@ from typer.testing import CliRunner
 
 import unrest
 import unrest.envs
+import unrest.methods.registry as registry_module
+import unrest.pipeline.fit as fit_module
 from unrest.cli import app
 from unrest.config import TRAINED_MODELS, ConfigError, FitConfig, option, resolve_fit_config
 from unrest.data.episode import EpisodeDataset
+from unrest.evaluation.evaluate import evaluate, run_policy
 from unrest.files import atomic_write_json, read_json
 from unrest.methods import (
     FitContext,
@@ -193,3 +196,26 @@ def test_the_extending_page_runs_as_written() -> None:
             exec(compile(block, str(EXTENDING), "exec"), {})
     finally:
         unregister("mean")
+
+
+def test_a_fit_packs_its_data_once_and_an_evaluation_checks_its_run_once(
+    dataset: EpisodeDataset, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    counts = {"pack": 0, "check": 0}
+
+    def counted(name: str, real: Any) -> Any:
+        def call(*args: Any, **kwargs: Any) -> Any:
+            counts[name] += 1
+            return real(*args, **kwargs)
+
+        return call
+
+    monkeypatch.setattr(fit_module, "pack", counted("pack", fit_module.pack))
+    fit(tiny("marwil"), dataset, tmp_path / "run", progress=False)
+    assert counts["pack"] == 1  # checked before the lock and under it, packed once
+    monkeypatch.setattr(
+        registry_module, "check_documents", counted("check", registry_module.check_documents)
+    )
+    evaluate(ENV, run_policy(tmp_path / "run"), episodes=2, seed=0, out=tmp_path / "e.jsonl",
+             n_envs=2, progress=False)  # fmt: skip
+    assert counts["check"] == 1
