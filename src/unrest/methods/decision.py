@@ -9,7 +9,7 @@ given target held constant.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -19,12 +19,14 @@ import torch
 from unrest.baselines.act import AdvantageTarget, fit_act, load_act
 from unrest.baselines.esper import fit_esper
 from unrest.config import ActConfig, EsperConfig, FitConfig, merge
+from unrest.methods.batches import StepLabels
 from unrest.methods.context import FitContext
 from unrest.methods.guidance import stage_predictor, stage_truncated
 from unrest.methods.policy import PolicyStage, condition_labels, return_labels, segmented_labels
 from unrest.methods.registry import MethodEntry, Stage, register
 from unrest.methods.returns import stage_returns, stage_uncertainty
 from unrest.methods.shapes import LabelStage
+from unrest.models.decision import Condition
 from unrest.planning.planner import BatchPlanner
 from unrest.runs import (
     GLOBAL_TARGETS,
@@ -54,13 +56,12 @@ class PlannerLoader:
 
     def __call__(
         self,
-        run_dir: Path,
+        run: Path,
         config: FitConfig,
         n_envs: int,
         device: torch.device,
         overrides: Mapping[str, Any],
     ) -> BatchPlanner:
-        run = run_dir
         planner_cfg = merge(config.planner, overrides) if overrides else config.planner
         data_doc, norm, spec = read_data_document(run)
         policy = load_decision_model(run / "policy", "policy", device)
@@ -130,18 +131,23 @@ def _truncated_sections(config: FitConfig) -> tuple[str, ...]:
     return ("returns", "truncated", "segmentation")
 
 
-def _policy(condition: Any, labels: Any, sections: tuple[str, ...], **kw: Any) -> Stage:
+def _policy(
+    condition: Condition,
+    labels: Callable[[FitContext], StepLabels],
+    sections: tuple[str, ...],
+    **kw: Any,
+) -> Stage:
     return Stage(
         "policy", PolicyStage(condition, labels, **kw), sections, train=lambda c: c.policy.train
     )
 
 
-def esper_labels(ctx: FitContext) -> Any:
+def esper_labels(ctx: FitContext) -> StepLabels:
     """ESPER's expected-return labels stand in for R_t."""
     return condition_labels(ctx, load_esper_labels(ctx.run_dir)["expected_return"])
 
 
-def act_labels(ctx: FitContext) -> Any:
+def act_labels(ctx: FitContext) -> StepLabels:
     """The advantage A_t of each step stands in for R_t."""
     return condition_labels(ctx, load_act_labels(ctx.run_dir)["advantage"])
 
