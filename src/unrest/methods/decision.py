@@ -56,24 +56,24 @@ class PlannerLoader:
 
     def __call__(
         self,
-        run: Path,
+        run_dir: Path,
         config: FitConfig,
         n_envs: int,
         device: torch.device,
         overrides: Mapping[str, Any],
     ) -> BatchPlanner:
         planner_cfg = merge(config.planner, overrides) if overrides else config.planner
-        data_doc, norm, spec = read_data_document(run)
-        policy = load_decision_model(run / "policy", "policy", device)
+        data_doc, norm, spec = read_data_document(run_dir)
+        policy = load_decision_model(run_dir / "policy", "policy", device)
         guided = self.guidance and planner_cfg.guided
         if guided and not policy.spec.dummy_trained:
             raise RunDirError(
-                f"{run}: its policy was trained without dummy tokens (fixed-horizon segmentation, "
-                "or no step segmented uncertain), so guided planning would feed it an embedding "
-                "it never learned; evaluate it with --set guided=false"
+                f"{run_dir}: its policy was trained without dummy tokens (fixed-horizon "
+                "segmentation, or no step segmented uncertain), so guided planning would feed it "
+                "an embedding it never learned; evaluate it with --set guided=false"
             )
         truncated = predictor = uncertain_policy = None
-        table_path = run / "policy" / GLOBAL_TARGETS
+        table_path = run_dir / "policy" / GLOBAL_TARGETS
         global_targets = load_npz(table_path)["quantiles"] if table_path.is_file() else None
         if config.policy.global_return == "window" and planner_cfg.global_target == "countdown":
             raise ValueError(
@@ -88,18 +88,20 @@ class PlannerLoader:
         fallback = config.segmentation.min_uncertain if config.predictor.target == "step" else 1
         default_hold = fallback
         if self.guidance:
-            truncated = load_return_model(run / "truncated", "truncated", device)
+            truncated = load_return_model(run_dir / "truncated", "truncated", device)
             if planner_cfg.guided:
-                predictor = load_predictor(run / "predictor")
-                default_hold = summary_number(run, "predictor", "hold", int, default=fallback)
-            if (run / "policy" / "policy_uncertain.json").is_file():
-                uncertain_policy = load_decision_model(run / "policy", "policy_uncertain", device)
+                predictor = load_predictor(run_dir / "predictor")
+                default_hold = summary_number(run_dir, "predictor", "hold", int, default=fallback)
+            if (run_dir / "policy" / "policy_uncertain.json").is_file():
+                uncertain_policy = load_decision_model(
+                    run_dir / "policy", "policy_uncertain", device
+                )
         advantage_target = None
         if self.advantage:
-            _, command = load_act(run / "act", device)
+            _, command = load_act(run_dir / "act", device)
             advantage_target = AdvantageTarget(command, norm.return_scale)
         default_target = (
-            summary_number(run, "esper", "default_target")
+            summary_number(run_dir, "esper", "default_target")
             if self.esper
             else data_doc["max_episode_return"]
         )
