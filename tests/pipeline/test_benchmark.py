@@ -15,6 +15,7 @@ import torch
 from unrest.config import ConfigError, resolve_fit_config
 from unrest.config.options import check_seeds
 from unrest.evaluation.evaluate import ExpertPolicy, load_policy
+from unrest.methods import returns as returns_stage
 from unrest.pipeline.benchmark import (
     SUITE_FORMAT,
     Scale,
@@ -29,7 +30,6 @@ from unrest.pipeline.benchmark import (
 )
 from unrest.pipeline.collect import expert_dataset
 from unrest.pipeline.fit import fit
-from unrest.pipeline.stages import returns as returns_stage
 from unrest.pipeline.suites import ENTRIES, SUITES, TOWN_SETTINGS, Entry
 from unrest.pipeline.tables import EXPERT
 from unrest.provenance import lock_sha256

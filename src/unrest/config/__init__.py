@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from unrest.config.baselines import (
     ActConfig,
@@ -54,21 +54,9 @@ from unrest.config.stages import (
     TruncatedReturnConfig,
 )
 
-Method = Literal["unrest", "dt", "bc", "marwil", "iql", "cql", "esper", "act", "doc", "splt", "tt"]
-# The FitConfig sections holding a trained model's ``train: TrainConfig``.
-TRAINED_MODELS = (
-    "returns",
-    "policy",
-    "truncated",
-    "marwil",
-    "iql",
-    "cql",
-    "esper",
-    "act",
-    "doc",
-    "splt",
-    "tt",
-)
+Method = str
+"""A method's name, as registered in ``unrest.methods`` (the one list of methods): the config
+cannot know the methods registered above it, so the registry refuses an unknown name."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +90,22 @@ class FitConfig:
     doc: DocConfig = option(DocConfig(), "Dichotomy of Control's latent, prior, value and policy")
     splt: SpltConfig = option(SpltConfig(), "SPLT's latent transformers and planner")
     tt: TtConfig = option(TtConfig(), "Trajectory Transformer's sequence model and beam search")
+
+
+def trained_sections(config_cls: type[FitConfig] = FitConfig) -> tuple[str, ...]:
+    """The sections of ``config_cls`` holding a trained model's ``train: TrainConfig`` (what
+    ``--steps`` sets), in field order; ``config_cls``: ``FitConfig`` or a method's own class
+    (``unrest.methods.config_class``)."""
+    defaults = config_cls()
+    return tuple(
+        f.name
+        for f in fields(config_cls)
+        if isinstance(getattr(getattr(defaults, f.name), "train", None), TrainConfig)
+    )
+
+
+TRAINED_MODELS = trained_sections()
+"""The FitConfig sections holding a trained model's ``train: TrainConfig``."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -178,9 +182,12 @@ def resolve_fit_config(
     preset: str = "paper",
     config_file: Path | None = None,
     assignments: Iterable[str] = (),
+    config_cls: type[FitConfig] = FitConfig,
     **top_level: Any,
 ) -> FitConfig:
-    """Defaults <- preset <- config file <- ``--set`` assignments <- explicit flags."""
+    """Defaults <- preset <- config file <- ``--set`` assignments <- explicit flags;
+    ``config_cls``: ``FitConfig`` with the sections of methods registered from outside the
+    package (``unrest.methods.config_class``)."""
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
     overrides: dict[str, Any] = dict(PRESETS[preset])
@@ -197,7 +204,7 @@ def resolve_fit_config(
     for text in assignments:
         overrides = deep_update(overrides, parse_assignment(text))
     overrides = deep_update(overrides, {k: v for k, v in top_level.items() if v is not None})
-    return merge(FitConfig(), overrides)
+    return merge(config_cls(), overrides)
 
 
 __all__ = [
@@ -231,5 +238,6 @@ __all__ = [
     "parse_assignment",
     "resolve_fit_config",
     "to_dict",
+    "trained_sections",
     "validate",
 ]

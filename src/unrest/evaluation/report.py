@@ -70,13 +70,12 @@ from unrest.evaluation.figures.rollouts import (
     rollout_trace,
 )
 from unrest.evaluation.figures.sensitivity import plot_sensitivity, read_sensitivity
+from unrest.methods import checked_run, read_run
 from unrest.provenance import provenance
 from unrest.runs import (
-    check_documents,
     is_finished,
     read_data_document,
     read_source,
-    run_config,
 )
 
 __all__ = [
@@ -240,7 +239,7 @@ def build_report(
     """
     directory = Path(directory)
     if (directory / "run.json").is_file():  # one run: an edited document is an error, not a note
-        check_documents(directory)
+        checked_run(directory)
     out = directory / "figures"
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
@@ -269,7 +268,7 @@ def build_report(
         slug = _slug(directory, run_dir)
         name = slug.rstrip("_") or run_dir.name
         try:
-            method = run_config(run_dir).method
+            method = read_run(run_dir)[0].method
         except Exception as e:
             notes.append(f"{name}: skipped, cannot read run.json: {e}")
             continue

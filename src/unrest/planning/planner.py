@@ -12,7 +12,9 @@ Per environment and step t, given the reward r_{t-1} of the previous action:
 
 DT runs use step 1 only (the global return-to-go is its condition); BC runs none; ACT runs
 condition on an advantage target, c(s_t) of its predictor at every step (or a given target held
-constant), never counted down. The same ``reset`` / ``act`` interface serves all of them, so
+constant), never counted down. The planner tells them apart by what its policy reads
+(``DecisionSpec.condition``: segmented, a return-to-go, none) and by the advantage target it is
+given, never by a method's name. The same ``reset`` / ``act`` interface serves all of them, so
 evaluation has one code path.
 
 Where we differ from Algorithm 1 as written, so that every condition the policy reads at test
@@ -46,6 +48,7 @@ from unrest.data.windows import unscale_actions
 from unrest.engine.inference import inference
 from unrest.models.decision import DecisionTransformer
 from unrest.models.return_model import ReturnTransformer
+from unrest.rollout import BatchPolicy
 from unrest.uncertainty.predictors import UncertaintyPredictor
 
 
@@ -104,7 +107,6 @@ class BatchPlanner:
 
     def __init__(
         self,
-        method: str,
         policy: DecisionTransformer,
         norm: NormStats,
         action_spec: ActionSpec,
@@ -121,14 +123,16 @@ class BatchPlanner:
         """``global_targets`` [T, 21]: quantiles of the data's global returns per timestep (the
         one-hot's ``quantile`` target); ``default_hold``: the dummy-token hold the fit
         calibrated (``hold_uncertain=0``); ``advantage_target``: ACT's c(s), normalised states
-        [N, obs_dim] -> advantage targets [N]."""
-        if method == "act" and advantage_target is None:
-            raise ValueError("an ACT planner needs its advantage target c(s)")
-        if method == "unrest" and truncated is None:
+        [N, obs_dim] -> advantage targets [N], in place of a return-to-go."""
+        condition = policy.spec.condition
+        self.segmented = condition == "segmented"  # Algorithm 1, steps 1-4
+        if advantage_target is not None and condition != "return_to_go":
+            raise ValueError("an advantage target stands in for a return-to-go condition")
+        if self.segmented and truncated is None:
             raise ValueError("an UNREST planner needs the truncated-return predictor")
-        if method == "unrest" and config.guided and predictor is None:
+        if self.segmented and config.guided and predictor is None:
             raise ValueError("guided planning needs an uncertainty predictor")
-        if method == "unrest" and config.guided and not policy.spec.dummy_trained:
+        if self.segmented and config.guided and not policy.spec.dummy_trained:
             raise ValueError(
                 "this policy was trained without dummy tokens (fixed-horizon segmentation, or no "
                 "uncertain step in its data), so guided planning would feed it an embedding it "
@@ -143,7 +147,7 @@ class BatchPlanner:
         for model in (policy, truncated, uncertain_policy):
             if model is not None:
                 model.eval()  # a planner only infers; ``inference`` then skips its mode walk
-        self.method, self.policy, self.norm, self.spec = method, policy, norm, action_spec
+        self.policy, self.norm, self.spec = policy, norm, action_spec
         self.config, self.truncated, self.predictor = config, truncated, predictor
         self.uncertain_policy, self.advantage_target = uncertain_policy, advantage_target
         self.horizon = policy.spec.horizon
@@ -259,7 +263,7 @@ class BatchPlanner:
             one_hot_target = np.where(self.countdown, self.global_target, from_table)
         uncertain = np.zeros(self.n, bool)
         score = np.zeros(self.n)
-        if self.method == "unrest":
+        if self.segmented:
             if self.config.guided:
                 assert self.predictor is not None
                 score = self.predictor.score(states)
@@ -289,9 +293,9 @@ class BatchPlanner:
             self.history.returns[rows, pos] = np.where(uncertain, 0.0, target)
             self.was_uncertain = uncertain
         else:
-            returns = self.global_target if self.method == "dt" else np.zeros(self.n)
-            if self.method == "act":
-                assert self.advantage_target is not None
+            conditioned = self.policy.spec.condition == "return_to_go"
+            returns = self.global_target if conditioned else np.zeros(self.n)
+            if self.advantage_target is not None:
                 given = ~np.isnan(self.fixed_target)
                 returns = self.fixed_target if given.all() else self.advantage_target(states)
                 returns = np.where(given, self.fixed_target, returns)
@@ -321,7 +325,7 @@ class BatchPlanner:
             "uncertain": uncertain,
             "h": cond_span,
             "span_target": np.where(uncertain, np.nan, self.span_target)
-            if self.method == "unrest"
+            if self.segmented
             else np.full(self.n, np.nan),
             "global_target": self.global_target.copy(),
             "global_condition": np.asarray(one_hot_target, dtype=np.float64).copy(),
@@ -331,27 +335,31 @@ class BatchPlanner:
 
 
 class Planner:
-    """One environment: ``reset(target_return=None)``, then ``act(observation, reward)``."""
+    """One environment's policy from the batched policy of one row (a ``BatchPlanner``, or any
+    method's ``BatchPolicy``): ``reset(target_return=None)``, then ``act(observation,
+    reward)``."""
 
-    def __init__(self, batch: BatchPlanner) -> None:
-        if batch.n != 1:
-            raise ValueError("Planner wraps a BatchPlanner of one environment")
+    def __init__(self, batch: BatchPolicy) -> None:
+        if getattr(batch, "n", 1) != 1:
+            raise ValueError("Planner wraps the batched policy of one environment")
         self.batch = batch
 
-    @property
-    def method(self) -> str:
-        return self.batch.method
-
-    def reset(self, target_return: float | None = None) -> None:
-        self.batch.reset(target_return=target_return)
+    def reset(self, target_return: float | None = None, seed: int | None = None) -> None:
+        """Start an episode; ``seed``: its env seed, for a policy that draws per episode;
+        ``target_return``: a planner's global target (a policy that takes none refuses one)."""
+        seeds = None if seed is None else np.array([seed])
+        if target_return is None:
+            self.batch.reset(seeds=seeds)
+        else:
+            self.batch.reset(seeds=seeds, target_return=target_return)  # type: ignore[call-arg]
 
     def act(self, observation: np.ndarray, reward: float = 0.0) -> Any:
-        action = self.batch.act(np.asarray(observation)[None], np.array([reward]))
-        return int(action[0]) if self.batch.spec.is_discrete else action[0]
+        action = self.batch.act(np.asarray(observation)[None], np.array([reward]))[0]
+        return action.item() if np.ndim(action) == 0 else action  # a discrete action as an int
 
     @property
     def info(self) -> dict[str, Any]:
-        """The last step: u, uncertain flag, h, R^h target, global target."""
+        """The last step: u, uncertain flag, h, R^h target, global target (a planner's)."""
         return {
             k: (v[0].item() if hasattr(v[0], "item") else v[0]) for k, v in self.batch.info.items()
         }
