@@ -10,6 +10,8 @@ from __future__ import annotations
 import logging
 import sys
 
+import typer
+
 from unrest.cli.app import app
 
 # Imported for their commands, in the order ``--help`` lists them: the loop, then the suites.
@@ -17,10 +19,13 @@ from unrest.cli.app import app
 from unrest.cli import data, fit, evaluate, suite  # noqa: F401
 # isort: on
 
+# The click command behind ``app``, for the generated CLI reference (docs/cli.md, mkdocs-click).
+click_command = typer.main.get_command(app)
+
 
 def main() -> None:  # pragma: no cover - the console script
     logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
     app()
 
 
-__all__ = ["app", "main"]
+__all__ = ["app", "click_command", "main"]
