@@ -1,0 +1,163 @@
+"""Every fenced snippet of the README and of docs/ runs as written.
+
+A page's blocks run in order in one fresh directory, as a reader would type them: Python blocks
+by ``exec`` in one namespace per page, shell blocks line by line, each ``unrest ...`` line in
+this process through typer's CliRunner (the console script's ``app``). A block that cannot run
+fails its page's test, naming the page and line; the only exceptions are the set-up commands
+in ``SETUP_COMMANDS``, each with the reason it is not run here.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from unrest.cli import app
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+
+PYTHON = {"python"}
+SHELL = {"bash", "sh", "shell", "console"}
+# Blocks that show rather than run: a command's output. A diff is an edit to the source, run
+# by checking that the lines it keeps or removes are the file's (``check_diff``).
+SHOWN = {"text"}
+DIFF = {"diff"}
+
+# Set-up of a machine, not a step of the package's use; each is run elsewhere.
+SETUP_COMMANDS = {
+    "make demo": "set-up, then minutes of SUMO driving; CI runs the set-up through make test",
+    "make test": "CI's own command (.ci/run), which runs this test",
+    "make lock": "re-resolves the lock in requirements/ against the package index",
+    "make docs": "the strict docs build, which make test runs before pytest",
+}
+
+_FENCE = re.compile(r"^```([^\n`]*)\n(.*?)^```[ \t]*$", re.M | re.S)
+
+
+@dataclass(frozen=True)
+class Block:
+    page: Path
+    line: int  # of the block's first line of code, 1-based
+    lang: str
+    code: str
+
+    def where(self, offset: int = 0) -> str:
+        return f"{self.page.relative_to(ROOT)}:{self.line + offset}"
+
+
+def blocks(page: Path) -> list[Block]:
+    text = page.read_text()
+    return [
+        Block(page, text.count("\n", 0, m.start(2)) + 1, m[1].strip(), m[2])
+        for m in _FENCE.finditer(text)
+    ]
+
+
+def shell_commands(block: Block) -> list[tuple[int, str]]:
+    """(line offset, command) of a shell block: continuations joined, comments and a
+    console's output lines dropped, the ``$`` prompt removed."""
+    commands: list[tuple[int, str]] = []
+    pending: tuple[int, str] | None = None
+    for offset, raw in enumerate(block.code.splitlines()):
+        line = raw.rstrip()
+        if pending is None:
+            if block.lang == "console":
+                if not line.startswith("$ "):
+                    continue
+                line = line[2:]
+            pending = (offset, "")
+        pending = (pending[0], pending[1] + line.removesuffix("\\"))
+        if not line.endswith("\\"):
+            if shlex.split(pending[1], comments=True):
+                commands.append(pending)
+            pending = None
+    return commands
+
+
+def run_shell(block: Block, runner: CliRunner) -> None:
+    for offset, command in shell_commands(block):
+        words = shlex.split(command, comments=True)
+        where = block.where(offset)
+        if " ".join(words) in SETUP_COMMANDS:
+            continue
+        if words[0] != "unrest":
+            pytest.fail(
+                f"{where}: cannot run {command!r}: a shell block may hold `unrest ...` "
+                f"commands and the set-up commands {sorted(SETUP_COMMANDS)}"
+            )
+        result = runner.invoke(app, words[1:])
+        if result.exit_code != 0:
+            detail = "".join(traceback.format_exception(result.exception))
+            if isinstance(result.exception, SystemExit):
+                detail = ""
+            pytest.fail(
+                f"{where}: {command!r} exited {result.exit_code}\n{result.output}{detail}"
+            )
+
+
+def run_python(block: Block, namespace: dict[str, object]) -> None:
+    # Leading newlines put the block's lines at their line numbers in the page, so a traceback
+    # points into the Markdown file.
+    code = compile("\n" * (block.line - 1) + block.code, str(block.page), "exec")
+    try:
+        exec(code, namespace)
+    except Exception:
+        pytest.fail(f"{block.where()}: the Python block raised\n{traceback.format_exc()}")
+
+
+def check_diff(block: Block) -> None:
+    """The file a diff edits exists, and the lines it keeps or removes are lines of it."""
+    header = re.search(r"^--- a/(\S+)$", block.code, re.M)
+    if header is None:
+        pytest.fail(f"{block.where()}: a diff block names its file (--- a/PATH)")
+    target = ROOT / header[1]
+    lines = set(target.read_text().splitlines()) if target.is_file() else set()
+    if not lines:
+        pytest.fail(f"{block.where()}: the diff edits {header[1]}, which is not a file")
+    for offset, line in enumerate(block.code.splitlines()):
+        if line.startswith(("---", "+++", "@@")) or not line.startswith((" ", "-")):
+            continue
+        if line[1:] not in lines:
+            pytest.fail(f"{block.where(offset)}: {header[1]} has no line {line[1:]!r}")
+
+
+PAGES_WITH_BLOCKS = [page for page in PAGES if blocks(page)]
+
+
+@pytest.mark.parametrize(
+    "page", PAGES_WITH_BLOCKS, ids=[str(p.relative_to(ROOT)) for p in PAGES_WITH_BLOCKS]
+)
+def test_snippets_run(page: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    runner = CliRunner()
+    namespace: dict[str, object] = {"__name__": "__docs__"}
+    for block in blocks(page):
+        if block.lang in PYTHON:
+            run_python(block, namespace)
+        elif block.lang in SHELL:
+            run_shell(block, runner)
+        elif block.lang in DIFF:
+            check_diff(block)
+        elif block.lang not in SHOWN:
+            pytest.fail(
+                f"{block.where()}: a block in {block.lang or 'no language'!r} cannot be "
+                f"run; use one of {sorted(PYTHON | SHELL | DIFF)} (or text for output)"
+            )
+
+
+def test_readme_is_short() -> None:
+    # The README is the way in; the reference lives in docs/.
+    lines = len((ROOT / "README.md").read_text().splitlines())
+    assert lines <= 100, f"README.md has {lines} lines; move the detail into docs/"
+
+
+def test_shell_commands_are_split_as_a_shell_would() -> None:
+    block = Block(ROOT / "README.md", 1, "console", "$ unrest fit \\\n  --seed 1  # why\nout\n")
+    assert shell_commands(block) == [(0, "unrest fit   --seed 1  # why")]
