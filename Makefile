@@ -1,5 +1,5 @@
 # `make demo` and `make test` do all set-up on a fresh machine (see scripts/bootstrap.sh).
-.PHONY: setup demo test bench
+.PHONY: setup demo test docs bench
 
 setup:
 	@bash scripts/bootstrap.sh
@@ -11,10 +11,15 @@ test: setup
 	.venv/bin/ruff check src tests benchmarks
 	.venv/bin/ruff format --check src tests benchmarks
 	.venv/bin/mypy
+	.venv/bin/mkdocs build --strict --site-dir build/site -q
 	@# pytest exits 5 when it collects nothing: say so instead of failing on it.
 	@# One process per core (each test file whole in one of them), at most 4: conftest gives each
 	@# one torch thread, so the processes do not oversubscribe the cores.
 	.venv/bin/pytest -n auto --maxprocesses 4 --dist loadfile || { rc=$$?; [ $$rc -eq 5 ] && echo "pytest collected no tests" || exit $$rc; }
+
+# The documentation site (README, docs/, benchmarks/ and results/ pages) into build/site.
+docs: setup
+	.venv/bin/mkdocs build --strict --site-dir build/site
 
 bench: setup
 	.venv/bin/python benchmarks/run_all.py

@@ -36,9 +36,10 @@ def _outside_pages() -> dict[str, str]:
 def _linked_assets(page: str) -> list[str]:
     """Repository paths of the files other than pages (figures) that ``page`` links to."""
     folder = posixpath.dirname(page)
-    targets = (posixpath.normpath(posixpath.join(folder, link)) for _, link in _LINK.findall(
-        (ROOT / page).read_text()
-    ))
+    targets = (
+        posixpath.normpath(posixpath.join(folder, link))
+        for _, link in _LINK.findall((ROOT / page).read_text())
+    )
     return [t for t in targets if not t.endswith(".md") and (ROOT / t).is_file()]
 
 

@@ -97,9 +97,7 @@ def run_shell(block: Block, runner: CliRunner) -> None:
             detail = "".join(traceback.format_exception(result.exception))
             if isinstance(result.exception, SystemExit):
                 detail = ""
-            pytest.fail(
-                f"{where}: {command!r} exited {result.exit_code}\n{result.output}{detail}"
-            )
+            pytest.fail(f"{where}: {command!r} exited {result.exit_code}\n{result.output}{detail}")
 
 
 def run_python(block: Block, namespace: dict[str, object]) -> None:
@@ -161,3 +159,25 @@ def test_readme_is_short() -> None:
 def test_shell_commands_are_split_as_a_shell_would() -> None:
     block = Block(ROOT / "README.md", 1, "console", "$ unrest fit \\\n  --seed 1  # why\nout\n")
     assert shell_commands(block) == [(0, "unrest fit   --seed 1  # why")]
+
+
+@pytest.mark.parametrize(
+    ("lang", "code", "says"),
+    [
+        ("sh", "unrest info --data missing.npz\n", "exited 2"),
+        ("sh", "# a comment\nls data\n", "cannot run 'ls data'"),
+        ("python", "x = 1\nraise ValueError('no')\n", "ValueError: no"),
+    ],
+)
+def test_a_failing_block_names_its_page_and_line(
+    lang: str, code: str, says: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    block = Block(ROOT / "docs" / "usage.md", 40, lang, code)
+    with pytest.raises(pytest.fail.Exception) as failure:
+        if lang == "python":
+            run_python(block, {})
+        else:
+            run_shell(block, CliRunner())
+    where = "docs/usage.md:41" if code.startswith("#") else "docs/usage.md:40"
+    assert where in str(failure.value) and says in str(failure.value)
