@@ -39,6 +39,7 @@ nav:
   - Usage guide: usage.md
   - Bring your own method, env or dataset: extending.md
   - CLI reference: cli.md
+  - Configuration keys: config-keys.md
   - API reference:
       - unrest: api/unrest.md
       - unrest.config: api/config.md

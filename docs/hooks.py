@@ -1,11 +1,13 @@
-"""mkdocs hooks: the pages that live outside docs/ join the site, and links resolve as on GitHub.
+"""mkdocs hooks: the pages that live outside docs/ join the site, links resolve as on GitHub, and
+the configuration keys get a page generated from their help.
 
 The repository's README is the home page, and benchmarks/README.md and results/*/README.md keep
 their repository paths on the site. They are read where they are, never copied into docs/.
 Every page links as it does on GitHub (the README to ``docs/usage.md``, a docs page to
 ``../results/paper/README.md``); ``on_page_markdown`` rewrites each relative link to the
 linked file's place on the site, so ``mkdocs build --strict`` still fails on a link to a file
-the site does not hold (a source file, a typo).
+the site does not hold (a source file, a typo). ``config-keys.md`` is written from
+``unrest.config.field_help``, the text ``unrest fit --help`` prints, so it cannot drift.
 """
 
 from __future__ import annotations
@@ -47,7 +49,30 @@ def _linked_assets(page: str) -> list[str]:
 _SITE: dict[str, str] = {}
 
 
+def _config_keys_page() -> str:
+    from unrest.config import FitConfig, field_help
+
+    lines = [
+        "# Configuration keys",
+        "",
+        "Every key of `unrest fit --set KEY=VALUE` (a dotted key, a JSON value) and of",
+        "`--config FILE` (the same keys, nested), with its meaning and default, as",
+        "`unrest fit --help` prints them. `unrest evaluate --set` takes the `planner.` keys",
+        "without their prefix (`--set guided=false`), and TT's search keys (`beam`, `horizon`,",
+        "`expand`).",
+    ]
+    section = None
+    for key, text in field_help(FitConfig).items():
+        head = key.split(".")[0] if "." in key else "general"
+        if head != section:
+            section = head
+            lines += ["", f"## {head}", "", "| key | meaning |", "|---|---|"]
+        lines.append(f"| `{key}` | {text.replace('|', '&#124;')} |")
+    return "\n".join(lines) + "\n"
+
+
 def on_files(files: Files, config: Any) -> Files:
+    files.append(File.generated(config, "config-keys.md", content=_config_keys_page()))
     for page, site in _outside_pages().items():
         _SITE[page] = site
         files.append(File.generated(config, site, abs_src_path=str(ROOT / page)))
