@@ -25,9 +25,7 @@ PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 
 PYTHON = {"python"}
 SHELL = {"bash", "sh", "shell", "console"}
-# Blocks that show rather than run: a command's output. A diff is an edit to the source, run
-# by checking that the lines it keeps or removes are the file's (``check_diff``).
-SHOWN = {"text"}
+# A diff is an edit to the source: it is checked, not run (``check_diff``).
 DIFF = {"diff"}
 
 # Set-up of a machine, not a step of the package's use; each is run elsewhere.
@@ -94,9 +92,13 @@ def run_shell(block: Block, runner: CliRunner) -> None:
             )
         result = runner.invoke(app, words[1:])
         if result.exit_code != 0:
-            detail = "".join(traceback.format_exception(result.exception))
-            if isinstance(result.exception, SystemExit):
-                detail = ""
+            # A command's own exit (an error: line) says enough; anything else, its traceback.
+            exception = result.exception
+            detail = (
+                ""
+                if isinstance(exception, SystemExit)
+                else "".join(traceback.format_exception(exception))
+            )
             pytest.fail(f"{where}: {command!r} exited {result.exit_code}\n{result.output}{detail}")
 
 
@@ -116,13 +118,12 @@ def check_diff(block: Block) -> None:
     if header is None:
         pytest.fail(f"{block.where()}: a diff block names its file (--- a/PATH)")
     target = ROOT / header[1]
-    lines = set(target.read_text().splitlines()) if target.is_file() else set()
-    if not lines:
+    if not target.is_file():
         pytest.fail(f"{block.where()}: the diff edits {header[1]}, which is not a file")
+    lines = set(target.read_text().splitlines())
     for offset, line in enumerate(block.code.splitlines()):
-        if line.startswith(("---", "+++", "@@")) or not line.startswith((" ", "-")):
-            continue
-        if line[1:] not in lines:
+        kept_or_removed = line.startswith((" ", "-")) and not line.startswith("---")
+        if kept_or_removed and line[1:] not in lines:
             pytest.fail(f"{block.where(offset)}: {header[1]} has no line {line[1:]!r}")
 
 
@@ -135,7 +136,7 @@ PAGES_WITH_BLOCKS = [page for page in PAGES if blocks(page)]
 def test_snippets_run(page: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.chdir(tmp_path)
     runner = CliRunner()
-    namespace: dict[str, object] = {"__name__": "__docs__"}
+    namespace: dict[str, object] = {"__name__": "__docs__"}  # the module of a page's classes
     for block in blocks(page):
         if block.lang in PYTHON:
             run_python(block, namespace)
@@ -143,10 +144,10 @@ def test_snippets_run(page: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatc
             run_shell(block, runner)
         elif block.lang in DIFF:
             check_diff(block)
-        elif block.lang not in SHOWN:
+        else:
             pytest.fail(
                 f"{block.where()}: a block in {block.lang or 'no language'!r} cannot be "
-                f"run; use one of {sorted(PYTHON | SHELL | DIFF)} (or text for output)"
+                f"run; use one of {sorted(PYTHON | SHELL | DIFF)}"
             )
 
 
@@ -181,3 +182,17 @@ def test_a_failing_block_names_its_page_and_line(
             run_shell(block, CliRunner())
     where = "docs/usage.md:41" if code.startswith("#") else "docs/usage.md:40"
     assert where in str(failure.value) and says in str(failure.value)
+
+
+def test_a_diff_must_match_the_file_it_edits() -> None:
+    edit = "--- a/src/unrest/envs/__init__.py\n+++ b/src/unrest/envs/__init__.py\n"
+    check_diff(
+        Block(
+            ROOT / "README.md",
+            1,
+            "diff",
+            edit + ' _ENVS: dict[str, tuple[str, str]] = {\n+    "x": ("a:b", "a:c"),\n',
+        )
+    )
+    with pytest.raises(pytest.fail.Exception, match=r"README\.md:3: .* has no line"):
+        check_diff(Block(ROOT / "README.md", 1, "diff", edit + " no such line\n"))
