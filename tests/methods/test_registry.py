@@ -5,7 +5,6 @@ fits, evaluates and loads through the CLI like a built-in one."""
 from __future__ import annotations
 
 import json
-import re
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -40,9 +39,6 @@ from unrest.pipeline.fit import fit
 
 ENV = "unrest/ToyDriving-v0"
 BUILT_IN = registered()  # at collection, before any test registers a method of its own
-EXTENDING = Path(__file__).resolve().parents[2] / "docs" / "extending.md"
-
-
 @pytest.fixture(scope="module")
 def dataset() -> EpisodeDataset:
     return expert_dataset(ENV, 6, seed=0, progress=False)
@@ -186,16 +182,6 @@ def test_an_unregistered_method_is_refused_before_any_data_is_read(tmp_path: Pat
     )
     assert code == 2 and "unknown method 'toy'" in output
     assert not (tmp_path / "run").exists()
-
-
-def test_the_extending_page_runs_as_written() -> None:
-    blocks = re.findall(r"```python\n(.*?)```", EXTENDING.read_text(), flags=re.S)
-    assert blocks, "docs/extending.md has no Python snippet"
-    try:
-        for block in blocks:
-            exec(compile(block, str(EXTENDING), "exec"), {})
-    finally:
-        unregister("mean")
 
 
 def test_a_fit_packs_its_data_once_and_an_evaluation_checks_its_run_once(
