@@ -106,7 +106,8 @@ def run_shell(block: Block, runner: CliRunner) -> None:
 def run_python(block: Block, namespace: dict[str, object]) -> None:
     # Leading newlines put the block's lines at their line numbers in the page, so a traceback
     # points into the Markdown file.
-    code = compile("\n" * (block.line - 1) + block.code, str(block.page), "exec")
+    # dont_inherit: a page's code runs without this file's ``from __future__`` imports.
+    code = compile("\n" * (block.line - 1) + block.code, str(block.page), "exec", dont_inherit=True)
     try:
         exec(code, namespace)
     except Exception:

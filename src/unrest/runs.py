@@ -219,21 +219,26 @@ def read_table(path: Path, fields: dict[str, type], optional: tuple[str, ...] = 
     return doc
 
 
-def run_config(run_dir: Path, config_cls: type[FitConfig] = FitConfig) -> FitConfig:
-    """The configuration a run was fitted with (every key checked as ``--config``'s are);
-    ``config_cls``: ``FitConfig`` with the sections of methods from outside the package
-    (``unrest.methods.config_class``)."""
+def read_run_document(run_dir: Path) -> dict[str, Any]:
+    """``run.json``, refused unless it is of ``RUN_FORMAT`` and a table of its three keys."""
     path = Path(run_dir) / "run.json"
     recorded = read_json(path) if path.is_file() else None
     found = recorded.get("format") if isinstance(recorded, dict) else RUN_FORMAT
     problem = format_problem(path, found, RUN_FORMAT, "run", "fit it again into a new --out")
     if problem:
         raise RunDirError(problem)
-    doc = read_table(path, {"format": int, "config": dict, "dataset": str})
+    return read_table(path, {"format": int, "config": dict, "dataset": str})
+
+
+def run_config(run_dir: Path, config_cls: type[FitConfig] = FitConfig) -> FitConfig:
+    """The configuration a run was fitted with (every key checked as ``--config``'s are);
+    ``config_cls``: ``FitConfig`` with the sections of methods from outside the package
+    (``unrest.methods.config_class``)."""
+    doc = read_run_document(run_dir)
     try:
         return from_dict(config_cls, doc["config"])
     except ConfigError as e:
-        raise RunDirError(f"{path}: {e}") from None
+        raise RunDirError(f"{Path(run_dir) / 'run.json'}: {e}") from None
 
 
 DATA_FIELDS: dict[str, type] = {

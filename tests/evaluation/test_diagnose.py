@@ -14,7 +14,8 @@ from tests.pipeline.test_cli import TINY, invoke, toy_data, unrest_run  # noqa: 
 from unrest.data.io import load_dataset
 from unrest.data.windows import pack
 from unrest.evaluation.diagnose import condition_sensitivity, relabel
-from unrest.runs import check_documents, load_decision_model, load_npz, read_data_document
+from unrest.methods import checked_run
+from unrest.runs import load_decision_model, load_npz, read_data_document
 from unrest.uncertainty.predictors import KNNPredictor, leave_one_out_flags
 
 
@@ -52,7 +53,7 @@ def test_diagnose_relabels_as_the_uncertainty_stage_did(unrest_run: Path, toy_da
     # The stage's labels.npz against diagnose's relabelling of the same data: one rule for u_t
     # (t = 0 left unlabelled) and for the segmentation at the run's eps.
     packed = pack(load_dataset(toy_data), read_data_document(unrest_run)[1])
-    labels = relabel(unrest_run, check_documents(unrest_run), packed)
+    labels = relabel(unrest_run, checked_run(unrest_run)[0], packed)
     saved = load_npz(unrest_run / "uncertainty" / "labels.npz")
     first = packed.timestep == 0
     assert np.all(labels["u"][first] == 0.0) and np.all(saved["u"][first] == 0.0)

@@ -39,6 +39,8 @@ from unrest.pipeline.fit import fit
 
 ENV = "unrest/ToyDriving-v0"
 BUILT_IN = registered()  # at collection, before any test registers a method of its own
+
+
 @pytest.fixture(scope="module")
 def dataset() -> EpisodeDataset:
     return expert_dataset(ENV, 6, seed=0, progress=False)

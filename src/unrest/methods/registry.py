@@ -41,7 +41,13 @@ from unrest.engine.trainer import derived_steps
 from unrest.methods.context import FitContext
 from unrest.planning.planner import Planner
 from unrest.rollout import BatchPolicy
-from unrest.runs import RunDirError, check_documents, read_table, require_finished, run_config
+from unrest.runs import (
+    RunDirError,
+    check_documents,
+    read_run_document,
+    require_finished,
+    run_config,
+)
 
 Sections = tuple[str, ...] | Callable[[FitConfig], tuple[str, ...]]
 """The ``FitConfig`` sections a stage's result depends on, fixed or read off the config."""
@@ -194,7 +200,7 @@ def read_run(run_dir: str | Path) -> tuple[FitConfig, MethodEntry]:
     """A run's configuration (``run.json``, read with its method's ``config_class``) and the
     entry of its method (``RunDirError`` for a method nobody registered)."""
     path = Path(run_dir) / "run.json"
-    method = read_table(path, {"config": dict, "dataset": str})["config"].get("method")
+    method = read_run_document(Path(run_dir))["config"].get("method")
     try:
         entry = method_entry(method) if isinstance(method, str) else None
     except ConfigError as e:
