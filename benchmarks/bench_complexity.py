@@ -17,9 +17,8 @@ one env. Each method runs in a child process of its own, so that its memory is i
 * memory: on a GPU, CUDA's max allocated during the fit (the paper's "GPU usage", one training
   model); on a CPU, the peak RSS the fit added to the process after imports and data loading.
 
-The paper's figures (A10 training, 3090 inference; 10^-2 s): BC 0.83 / 0.15, DT 0.93 / 0.16,
-TT 32.7 / 25.6, SPLT 4.20 / 0.89, UNREST 1.47 / 0.24; GPU usage relative to BC: DT 1.46,
-TT 23.3, SPLT 1.96, UNREST 1.48. The ratios to BC are the comparable part.
+The paper's figures are ``common.PAPER_TABLE4`` (an A10 for training, a 3090 for inference);
+the ratios to BC are the comparable part.
 """
 
 from __future__ import annotations

@@ -23,6 +23,27 @@ import torch
 RESULTS = Path(__file__).resolve().parent / "results"
 REPO = Path(__file__).resolve().parent.parent
 
+PAPER_TABLE4: dict[str, dict[str, float]] = {
+    "bc": {"train_s_per_iteration": 0.83e-2, "inference_s_per_step": 0.15e-2, "memory_vs_bc": 1.0},
+    "dt": {"train_s_per_iteration": 0.93e-2, "inference_s_per_step": 0.16e-2, "memory_vs_bc": 1.46},
+    "tt": {"train_s_per_iteration": 32.7e-2, "inference_s_per_step": 25.6e-2, "memory_vs_bc": 23.3},
+    "splt": {
+        "train_s_per_iteration": 4.20e-2,
+        "inference_s_per_step": 0.89e-2,
+        "memory_vs_bc": 1.96,
+    },
+    "unrest": {
+        "train_s_per_iteration": 1.47e-2,
+        "inference_s_per_step": 0.24e-2,
+        "memory_vs_bc": 1.48,
+    },
+}
+"""The paper's Table 4 (App. "Complexity Comparisons"), in seconds (the paper prints 10^-2 s):
+training time per iteration, inference time per env step, and GPU usage relative to BC (the
+paper gives no absolute memory). The one copy of these figures that the benchmarks quote."""
+
+PAPER_TABLE4_HARDWARE = {"training": "NVIDIA A10", "inference": "NVIDIA RTX 3090"}
+
 
 def parser(description: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
