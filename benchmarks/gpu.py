@@ -10,7 +10,8 @@ are paid there, not in the timed fit). Then, on the fitted run:
 * training steps/s: each stage's optimiser steps over the training seconds that the product's
   loop (``unrest.engine.trainer.train``) measures; that loop reads every step's loss on the host
   (its finiteness check) and the last one with ``.item()``, so the GPU has finished every step
-  it is charged for. The return ensembles (A and S, one step) and the policy are the figures;
+  it is charged for. A step is the product's: its batch is drawn on the host and copied to the
+  device, as in a real fit. The return ensembles (A and S, one step) and the policy are the figures;
   one UNREST iteration (ensembles + policy + truncated-return model, one step each) is what the
   paper's training time per iteration compares with;
 * labelling: ``label_uncertainty`` (A and S over every window of the packed dataset, at the
@@ -18,7 +19,8 @@ are paid there, not in the timed fit). Then, on the fitted run:
   bracketed by ``torch.cuda.synchronize``; u_t labels per second;
 * planner step: ``unrest.load_planner`` on the fitted run, ``--planner-warmup`` steps and then
   ``--planner-steps`` timed ``act`` calls (one environment, a reset every ``EPISODE`` steps),
-  each bracketed by ``torch.cuda.synchronize``; p50, p99 and mean latency;
+  each bracketed by ``torch.cuda.synchronize``; p50, p99 and mean latency (the uncertainty
+  predictor's nearest-neighbour query runs on the host, as in the product);
 * peak memory of each phase: ``torch.cuda.max_memory_allocated`` (reset before the phase) on a
   GPU; on a CPU the process's peak RSS so far (``ru_maxrss``, never reset).
 
