@@ -10,10 +10,10 @@ are paid there, not in the timed fit). Then, on the fitted run:
 * training steps/s: each stage's optimiser steps over the training seconds that the product's
   loop (``unrest.engine.trainer.train``) measures; that loop reads every step's loss on the host
   (its finiteness check) and the last one with ``.item()``, so the GPU has finished every step
-  it is charged for. A step is the product's: its batch is drawn on the host and copied to the
-  device, as in a real fit. The return ensembles (A and S, one step) and the policy are the figures;
-  one UNREST iteration (ensembles + policy + truncated-return model, one step each) is what the
-  paper's training time per iteration compares with;
+  it is charged for. A step is the product's: its batch is drawn on the host and copied to
+  the device, as in a real fit. The return ensembles (A and S, one step) and the policy are
+  the figures; one UNREST iteration (ensembles + policy + truncated-return model, one step
+  each) is what the paper's training time per iteration compares with;
 * labelling: ``label_uncertainty`` (A and S over every window of the packed dataset, at the
   fit's batch size) for ``--label-passes`` passes after a warm-up pass over a small dataset,
   bracketed by ``torch.cuda.synchronize``; u_t labels per second;
