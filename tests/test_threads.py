@@ -45,8 +45,8 @@ def _fresh_policy(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
 def test_a_request_beats_the_environment_which_beats_the_policy() -> None:
     assert choose_threads(LARGE, requested=2, environ=ENV, cores=8, idle=8).threads == 2
     assert choose_threads(LARGE, environ=ENV, cores=8, idle=8).threads == 3
-    assert choose_threads(LARGE, environ={**ENV, "UNREST_THREADS": "0"}).threads == 5
-    assert choose_threads(LARGE, environ={"OMP_NUM_THREADS": "4,2"}).threads == 4
+    assert choose_threads(LARGE, environ={**ENV, "UNREST_THREADS": "0"}, cores=8).threads == 5
+    assert choose_threads(LARGE, environ={"OMP_NUM_THREADS": "4,2"}, cores=8).threads == 4
     policy = choose_threads(LARGE, environ={}, cores=8, idle=8)
     assert (policy.threads, policy.reason) == (
         8,

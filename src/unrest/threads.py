@@ -13,6 +13,8 @@ The rule, first match wins:
 1. an explicit request (``unrest --threads N``; it holds for the rest of the process);
 2. ``UNREST_THREADS=N``, then ``OMP_NUM_THREADS=N`` (``UNREST_THREADS=0`` defers to what follows;
    ``UNREST_THREADS=default`` or ``--threads -1`` leaves torch's own default, for comparisons);
+   an explicit count is capped at the cores this process has: more only stalls every op, and
+   a count in the millions makes torch start threads until the machine can fork no more;
 3. 1 thread for small work (``training_work`` below ``SMALL_WORK``), or where this process
    has one core (affinity, cgroup CPU quota);
 4. else the cores this process has that other processes leave idle, at least 1 and at most
@@ -232,11 +234,16 @@ def _parse_env(text: str) -> int:
     return int(text)
 
 
-def _explicit(value: int, source: str) -> ThreadChoice:
+def _explicit(value: int, source: str, cores: int | None) -> ThreadChoice:
     if value == TORCH_DEFAULT:
         return ThreadChoice(_TORCH_DEFAULT_THREADS, f"torch's default, {source}", True)
     if value < TORCH_DEFAULT:
         raise ValueError(f"{source}: {value} threads; expected a count, 0 or {TORCH_DEFAULT}")
+    cores = available_cores() if cores is None else cores
+    if value > cores:
+        return ThreadChoice(
+            cores, f"{source} ({value}), capped at the {cores} cores this process has"
+        )
     return ThreadChoice(value, source)
 
 
@@ -253,14 +260,14 @@ def choose_threads(
     0 the rule. ``environ``, ``cores`` (``available_cores``) and ``idle`` (``idle_cores``) are
     read from the process where None."""
     if requested:
-        return _explicit(requested, "requested")
+        return _explicit(requested, "requested", cores)
     env = os.environ if environ is None else environ
     text = env.get("UNREST_THREADS", "").strip()
     if text and (value := _parse_env(text)):
-        return _explicit(value, f"UNREST_THREADS={text}")
+        return _explicit(value, f"UNREST_THREADS={text}", cores)
     omp = env.get("OMP_NUM_THREADS", "").split(",")[0].strip()
     if omp.isdigit() and int(omp) > 0:  # torch read it too; anything else torch ignores
-        return ThreadChoice(int(omp), f"OMP_NUM_THREADS={omp}")
+        return _explicit(int(omp), f"OMP_NUM_THREADS={omp}", cores)
     cores = available_cores() if cores is None else cores
     where = f"{cores} core" + ("s" if cores > 1 else "")
     if work_size is not None and work_size < SMALL_WORK:

@@ -78,7 +78,8 @@ THREADS_HELP = (
     "preset: parameters x batch < 5e7) or on one core, else the cores this process gets "
     "(affinity, cgroup quota) that other processes leave idle (a 0.25 s sample of /proc/stat, "
     "else the 1-minute load average), "
-    "at most 8; UNREST_THREADS, then OMP_NUM_THREADS, override the policy. -1: torch's "
+    "at most 8; UNREST_THREADS, then OMP_NUM_THREADS, override the policy. A count is capped "
+    "at the cores this process gets. -1: torch's "
     "default (one per CPU)."
 )
 

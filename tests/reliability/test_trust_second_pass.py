@@ -1,0 +1,51 @@
+"""Input that contradicts itself or the files it names is refused with one error line, exit 2,
+and leaves every file as it was (locks included); a thread count is capped at the cores."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from tests.reliability.conftest import invoke
+from unrest import threads
+
+TOY = "unrest/ToyDriving-v0"
+
+
+def refused(code: int, output: str, *expected: str) -> None:
+    errors = [line for line in output.splitlines() if line.startswith("error:")]
+    assert code == 2 and len(errors) == 1, output
+    for text in expected:
+        assert text in errors[0], output
+
+
+def expert(out: Path, *more: str | Path) -> tuple[int, str]:
+    return invoke(
+        "evaluate", "--env", TOY, "--policy", "expert", "--episodes", 2, "--out", out,
+        "--quiet", *more,
+    )  # fmt: skip
+
+
+@pytest.fixture
+def fresh_threads(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """torch's thread setters recorded, not called (a count in the millions would start that
+    many threads), and the process's standing request restored afterwards."""
+    counts: list[int] = []
+    monkeypatch.setattr(threads, "_state", threads._State())
+    monkeypatch.setattr(torch, "set_num_threads", counts.append)
+    monkeypatch.setattr(torch, "set_num_interop_threads", counts.append)
+    return counts
+
+
+def test_a_thread_count_beyond_the_cores_is_capped(
+    fresh_threads: list[int], small_data: Path
+) -> None:
+    cores = threads.available_cores()
+    capped = threads.choose_threads(requested=1_000_000, environ={}, cores=2)
+    assert capped.threads == 2 and "capped at the 2 cores" in capped.reason
+    assert threads.choose_threads(environ={"UNREST_THREADS": "999"}, cores=3).threads == 3
+    code, output = invoke("--threads", 1_000_000, "info", "--data", small_data)
+    assert code == 0, output
+    assert fresh_threads and max(fresh_threads) <= cores
