@@ -632,7 +632,7 @@ def test_broken_minari_layout(tmp_path: Path) -> None:
     path = save_dataset(make_dataset(n_episodes=3), tmp_path / "ds3")
     raw = json.loads((path / "data" / "metadata.json").read_text())
     (path / "data" / "metadata.json").write_text(json.dumps({**raw, "total_episodes": 5}))
-    assert "episode 3" in error_of(lambda: load_dataset(path))
+    assert "total_episodes is 5, but the data holds 3" in error_of(lambda: load_dataset(path))
 
 
 # ------------------------------------------------------------------------------------------

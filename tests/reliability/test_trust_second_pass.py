@@ -3,13 +3,17 @@ and leaves every file as it was (locks included); a thread count is capped at th
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
 import torch
 
+from tests.conftest import BOX_SPEC, random_dataset
 from tests.reliability.conftest import invoke
+from tests.reliability.test_refusals import snapshot
 from unrest import threads
+from unrest.data.io import save_dataset
 
 TOY = "unrest/ToyDriving-v0"
 
@@ -49,3 +53,21 @@ def test_a_thread_count_beyond_the_cores_is_capped(
     code, output = invoke("--threads", 1_000_000, "info", "--data", small_data)
     assert code == 0, output
     assert fresh_threads and max(fresh_threads) <= cores
+
+
+# -- Minari metadata -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "expected"),
+    [("total_episodes", 3, "total_episodes is 3"), ("total_steps", 5, "total_steps is 5")],
+)
+def test_minari_metadata_that_contradicts_the_data_is_refused(
+    tmp_path: Path, key: str, value: int, expected: str
+) -> None:
+    path = save_dataset(random_dataset(0, [8] * 20, 3, BOX_SPEC, name="m"), tmp_path / "ds")
+    metadata = path / "data" / "metadata.json"
+    metadata.write_text(json.dumps({**json.loads(metadata.read_text()), key: value}))
+    before = snapshot(tmp_path)
+    refused(*invoke("info", "--data", path), "metadata.json", expected)
+    assert snapshot(tmp_path) == before

@@ -181,6 +181,45 @@ def _minari_infos(infos: object, t: int) -> dict[str, np.ndarray]:
     return out
 
 
+def _stored_episodes(data_dir: Path, data_format: str) -> int | None:
+    """How many episodes the data itself holds, whatever the metadata says; None for a storage
+    format whose layout is not known here."""
+    if data_format == "hdf5":
+        import h5py
+
+        path = data_dir / _MINARI_MAIN_FILE
+        try:
+            with h5py.File(path, "r") as f:
+                return sum(1 for key in f if key.startswith("episode_"))
+        except OSError as e:
+            raise DataError(f"{path}: cannot be read as HDF5 ({e})") from e
+    if data_format == "arrow":
+        return sum(1 for p in data_dir.iterdir() if p.is_dir() and p.name.isdigit())
+    return None
+
+
+def _check_episode_total(data_dir: Path, metadata: dict[str, Any]) -> None:
+    """Refuse metadata whose ``total_episodes`` is not the number of episodes the data holds:
+    Minari reads as many as the metadata says, so a smaller count silently drops the rest."""
+    stored = _stored_episodes(data_dir, metadata["data_format"])
+    recorded = metadata.get("total_episodes", stored)
+    if stored is not None and recorded != stored:
+        raise DataError(
+            f"{data_dir / _MINARI_METADATA}: total_episodes is {recorded!r}, but the data holds "
+            f"{stored} episodes; the metadata contradicts the data"
+        )
+
+
+def _check_step_total(data_dir: Path, metadata: dict[str, Any], steps: int) -> None:
+    """Refuse metadata whose ``total_steps`` is not the steps its episodes hold."""
+    recorded = metadata.get("total_steps", steps)
+    if recorded != steps:
+        raise DataError(
+            f"{data_dir / _MINARI_METADATA}: total_steps is {recorded!r}, but the episodes hold "
+            f"{steps} steps; the metadata contradicts the data"
+        )
+
+
 def _iterate_checked(src: str, episodes: Iterator[Any]) -> Iterator[tuple[int, Any]]:
     """``enumerate(episodes)``, turning a failure to read episode ``i`` into a DataError."""
     index = 0
@@ -203,6 +242,7 @@ def load_minari(data_dir: Path, action_spec: ActionSpec | None, name: str | None
     from minari import MinariDataset
 
     metadata = _read_minari_metadata(data_dir)
+    _check_episode_total(data_dir, metadata)
     src = str(data_dir.parent if data_dir.name == _MINARI_DATA else data_dir)
     try:
         minari_dataset = MinariDataset(data_dir)
@@ -223,6 +263,7 @@ def load_minari(data_dir: Path, action_spec: ActionSpec | None, name: str | None
         raise DataError(f"{src}: the dataset holds no episode")
     observations, actions, rewards, terminations, truncations = zip(*per_episode, strict=True)
     lengths = np.array([r.shape[0] for r in rewards], dtype=np.int64)
+    _check_step_total(data_dir, metadata, int(lengths.sum()))
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     flat = Flat(
         states=as_float32(
