@@ -130,7 +130,20 @@ def check_run(
     anything is written, so that a refused command leaves the directory as it found it: another
     method's run, other data, a stage made with another configuration, an earlier stage that is
     neither finished nor about to run, a stage directory that is a symbolic link.
-    ``stage_configs``: every stage of the method, in order, with its ``config.json``."""
+    ``stage_configs``: every stage of the method, in order, with its ``config.json``. A folder
+    with files but no ``run.json`` is someone else's (a user's folder, a Minari dataset) unless
+    it holds only what a fit killed before ``run.json`` leaves: its lock, an atomic temporary."""
+    if run_dir.is_dir() and not (run_dir / "run.json").is_file():
+        foreign = sorted(
+            p.name
+            for p in run_dir.iterdir()
+            if p.name != RUN_LOCK and not (p.name.startswith(".") and p.name.endswith(".tmp"))
+        )
+        if foreign:
+            raise RunDirError(
+                f"{run_dir}: not empty and not a run directory of unrest (no run.json; it holds "
+                f"{', '.join(foreign[:3])}); use a new --out directory"
+            )
     if (run_dir / "run.json").is_file():
         found = run_config(run_dir, type(config)).method
         if found != config.method:

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tests.conftest import BOX_SPEC, random_dataset
-from tests.reliability.conftest import invoke
+from tests.reliability.conftest import FIT_DT, invoke
 from tests.reliability.test_refusals import snapshot
 from unrest import threads
 from unrest.data.io import save_dataset
@@ -71,3 +71,29 @@ def test_minari_metadata_that_contradicts_the_data_is_refused(
     before = snapshot(tmp_path)
     refused(*invoke("info", "--data", path), "metadata.json", expected)
     assert snapshot(tmp_path) == before
+
+
+# -- fit into a folder that is not a run -----------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["a user's folder", "a Minari dataset"])
+def test_fit_refuses_a_folder_that_is_not_a_run(
+    small_data: Path, tmp_path: Path, kind: str
+) -> None:
+    folder = tmp_path / "userdir"
+    if kind == "a Minari dataset":
+        save_dataset(random_dataset(1, [12] * 4, 3, BOX_SPEC, name="m"), folder)
+    else:
+        folder.mkdir()
+        (folder / "thesis.txt").write_text("four years of work\n")
+    before = snapshot(tmp_path)
+    refused(*invoke(*FIT_DT, "--data", small_data, "--out", folder), "no run.json")
+    assert snapshot(tmp_path) == before
+
+
+def test_fit_resumes_a_folder_left_with_only_its_lock(small_data: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / ".lock").write_text("pid 1 (killed before run.json)\n")
+    code, output = invoke(*FIT_DT, "--data", small_data, "--out", run)
+    assert code == 0, output
