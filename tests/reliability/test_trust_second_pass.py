@@ -4,6 +4,7 @@ and leaves every file as it was (locks included); a thread count is capped at th
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -97,3 +98,13 @@ def test_fit_resumes_a_folder_left_with_only_its_lock(small_data: Path, tmp_path
     (run / ".lock").write_text("pid 1 (killed before run.json)\n")
     code, output = invoke(*FIT_DT, "--data", small_data, "--out", run)
     assert code == 0, output
+
+
+def test_report_refuses_a_garbled_source_before_drawing(toy_run: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(toy_run, run)
+    shutil.rmtree(run / "figures", ignore_errors=True)
+    (run / "source.json").write_text('{"data_path": 5}')
+    before = snapshot(tmp_path)
+    refused(*invoke("report", run, "--no-rollouts"), "source.json")
+    assert snapshot(tmp_path) == before

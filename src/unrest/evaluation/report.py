@@ -240,13 +240,17 @@ def build_report(
     directory = Path(directory)
     if (directory / "run.json").is_file():  # one run: an edited document is an error, not a note
         checked_run(directory)
+    pattern = runs
+    runs_found = _find_runs(directory, pattern)
+    for run_dir in runs_found:
+        # The figures read it (the dataset, the env): a garbled one is refused before the
+        # first figure is drawn, not after some are.
+        read_source(run_dir)
     out = directory / "figures"
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     notes: list[str] = []
     numbers: dict[str, Any] = {}
-    pattern = runs
-    runs_found = _find_runs(directory, pattern)
     if not runs_found:
         where = f" matching {pattern!r}" if pattern else ""
         notes.append(f"no fitted run (run.json){where} in {directory} or under its runs/")
