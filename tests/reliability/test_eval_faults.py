@@ -110,7 +110,7 @@ def test_retry_failed_reruns_only_the_failed_episodes(tmp_path: Path) -> None:
     evaluate(ENV_ID, ZeroPolicy(), out=out, n_envs=1, progress=False, **common)  # type: ignore[arg-type]
     # An episode recorded as failed (say, by an env bug since fixed) ...
     with out.open("a") as f:
-        f.write('{"episode": 1, "failed": true, "reason": "an old bug"}\n')
+        f.write('{"episode": 1, "seed": 1, "failed": true, "reason": "an old bug"}\n')
     lines = out.read_text().splitlines()
     summary = evaluate(ENV_ID, ZeroPolicy(), out=out, n_envs=1, progress=False, **common)  # type: ignore[arg-type]
     assert summary["failed"] == 1 and out.read_text().splitlines() == lines  # resume: kept

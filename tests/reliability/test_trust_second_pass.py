@@ -15,6 +15,7 @@ from tests.reliability.conftest import FIT_DT, invoke
 from tests.reliability.test_refusals import snapshot
 from unrest import threads
 from unrest.data.io import save_dataset
+from unrest.evaluation.results import summary_path
 
 TOY = "unrest/ToyDriving-v0"
 
@@ -54,6 +55,66 @@ def test_a_thread_count_beyond_the_cores_is_capped(
     code, output = invoke("--threads", 1_000_000, "info", "--data", small_data)
     assert code == 0, output
     assert fresh_threads and max(fresh_threads) <= cores
+
+
+@pytest.fixture(scope="module")
+def toy_dt(toy_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("runs") / "dt"
+    code, output = invoke(*FIT_DT, "--data", toy_data, "--out", run)
+    assert code == 0, output
+    return run
+
+
+# -- results files ---------------------------------------------------------------------------
+
+
+def test_two_results_files_never_share_a_summary(tmp_path: Path) -> None:
+    res = tmp_path / "res"
+    code, output = expert(res / "a.jsonl")
+    assert code == 0, output
+    assert json.loads(summary_path(res / "a.jsonl").read_text())["results"] == "a.jsonl"
+    before = snapshot(res)
+    refused(*expert(res / "a.json"), "a.summary.json", "a.jsonl")
+    assert snapshot(res) == before
+    code, output = expert(res / "a.jsonl")  # its own file resumes as before
+    assert code == 0, output
+
+
+def test_a_summary_that_names_no_file_belongs_to_the_sibling_with_rows(tmp_path: Path) -> None:
+    code, output = expert(tmp_path / "a.jsonl")
+    assert code == 0, output
+    summary = summary_path(tmp_path / "a.jsonl")
+    doc = json.loads(summary.read_text())
+    del doc["results"]  # as summaries from before they named their file
+    summary.write_text(json.dumps(doc))
+    before = snapshot(tmp_path)
+    refused(*expert(tmp_path / "a.json"), "a.summary.json", "a.jsonl")
+    assert snapshot(tmp_path) == before
+
+
+def _rows(out: Path) -> list[dict[str, object]]:
+    return [json.loads(line) for line in out.read_text().splitlines()]
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda rows: {"episode": 1, "return": 1000.0},  # lacks the seed and the length
+        lambda rows: {**rows[1], "seed": 777},  # not the file's seed + episode
+        lambda rows: {**rows[0], "failed": True, "seed": None},
+    ],
+    ids=["hand-made row", "another seed", "seed not a number"],
+)
+def test_an_edited_row_is_refused_naming_its_line(tmp_path: Path, edit: object) -> None:
+    out = tmp_path / "a.jsonl"
+    code, output = expert(out)
+    assert code == 0, output
+    with out.open("a") as f:
+        f.write(json.dumps(edit(_rows(out))) + "\n")  # type: ignore[operator]
+    before = snapshot(tmp_path)
+    refused(*expert(out), str(out), "line 3")
+    refused(*expert(out, "--episodes", 3), str(out), "line 3")
+    assert snapshot(tmp_path) == before
 
 
 # -- Minari metadata -------------------------------------------------------------------------
@@ -98,6 +159,38 @@ def test_fit_resumes_a_folder_left_with_only_its_lock(small_data: Path, tmp_path
     (run / ".lock").write_text("pid 1 (killed before run.json)\n")
     code, output = invoke(*FIT_DT, "--data", small_data, "--out", run)
     assert code == 0, output
+
+
+# -- refusals write nothing ------------------------------------------------------------------
+
+
+EVALUATE_REFUSALS = {
+    "a setting that is not a number": (["--set", "eta=abc"], "eta"),
+    "an unknown setting": (["--set", "nope=1"], "nope"),
+    "a setting out of range": (["--set", "eta=-5"], "eta"),
+    "a device this machine lacks": (["--device", "cuda:7"], "cuda"),
+    "an env of other spaces": (["--env", "CartPole-v1"], "fitted on observations"),
+}
+
+
+@pytest.mark.parametrize("case", list(EVALUATE_REFUSALS))
+def test_a_refused_evaluation_writes_nothing(toy_dt: Path, tmp_path: Path, case: str) -> None:
+    more, expected = EVALUATE_REFUSALS[case]
+    ev = tmp_path / "ev"
+    ev.mkdir()
+    (ev / "keep.txt").write_text("mine\n")
+    before = snapshot(ev)
+    args = ["evaluate", "--env", TOY, "--run", toy_dt, "--episodes", 2, "--quiet"]
+    refused(*invoke(*args, "--out", ev / "r.jsonl", *more), expected)
+    assert snapshot(ev) == before
+
+
+def test_a_results_file_refused_as_not_ours_leaves_no_lock(tmp_path: Path) -> None:
+    notes = tmp_path / "notes.txt"
+    notes.write_text("not results\n")
+    before = snapshot(tmp_path)
+    refused(*expert(notes), "notes.txt", "not a results file")
+    assert snapshot(tmp_path) == before
 
 
 def test_report_refuses_a_garbled_source_before_drawing(toy_run: Path, tmp_path: Path) -> None:

@@ -32,14 +32,15 @@ from unrest.evaluation.ray_executor import check_ray_address, run_on_ray
 from unrest.evaluation.results import (
     MADE_BY,
     append_row,
+    check_claim,
     claim,
     finished_episodes,
     open_rows,
     summary_head,
-    summary_path,
+    write_summary,
 )
 from unrest.evaluation.workers import run_in_workers
-from unrest.files import atomic_write_json, exclusive_lock
+from unrest.files import exclusive_lock
 from unrest.methods import check_fitted, load_policy, read_run
 from unrest.rollout import BatchPolicy, EpisodePolicies, Policy
 from unrest.runs import RunDirError, fingerprint, read_data_document
@@ -66,7 +67,8 @@ class RunPolicy:
         """Refuse (``RunDirError``), before any episode, a run that is not fully fitted or whose
         documents are not sound (``methods.check_fitted``), and an env whose observation or
         action space is not the run's data's: the policy would meet a broadcast error at its
-        first step, or step a Box env with Discrete actions."""
+        first step, or step a Box env with Discrete actions; and planner settings or a device
+        the policy refuses."""
         check_fitted(self.run_dir)
         doc, _, spec = read_data_document(self.run_dir)
         obs, act = env.observation_space, env.action_space
@@ -86,6 +88,9 @@ class RunPolicy:
                 f"{self.run_dir} was fitted on observations Box({doc['obs_dim']},) and actions "
                 f"{wanted}; the env has observations {obs} and actions {act}"
             )
+        # Built once here, so that its settings (each method reads its own) and its device are
+        # refused before any summary or lock is written, not at the first episode.
+        load_policy(self.run_dir, 1, self.device, checked=True, **dict(self.overrides))
 
     def identity(self) -> dict[str, Any]:
         """What makes this policy's results (the device does not): the run, its weights and
@@ -226,7 +231,7 @@ def summarize_file(out: Path, episodes: int, header: dict[str, Any]) -> dict[str
     """Summary of the first ``episodes`` episodes of a results file, written beside it."""
     rows = [r for i, r in sorted(finished_episodes(out).items()) if i < episodes]
     summary = {**header, **summarize(rows)}
-    atomic_write_json(summary_path(out), summary)
+    write_summary(out, summary)
     return summary
 
 
@@ -293,19 +298,21 @@ def evaluate_files(
                     check(env)
         finally:
             env.close()
+    identities: dict[PolicyRecipe, dict[str, Any]] = {}  # a run's weights are hashed once
+    made_by = []
+    for f in files:
+        policy = f.setting.policy
+        if policy not in identities:
+            identities[policy] = recipe_identity(policy)
+        made_by.append(f.made_by(identities[policy]))
+        check_claim(f.out, made_by[-1])  # a refusal leaves no lock file
     with contextlib.ExitStack() as locks:
         for out in sorted({f.out for f in files}):
             locks.enter_context(
                 exclusive_lock(out.with_name(out.name + ".lock"), f"results file {out}")
             )
-        identities: dict[PolicyRecipe, dict[str, Any]] = {}  # a run's weights are hashed once
-        made_by = []
-        for f in files:
-            policy = f.setting.policy
-            if policy not in identities:
-                identities[policy] = recipe_identity(policy)
-            made_by.append(f.made_by(identities[policy]))
-            claim(f.out, made_by[-1], f.header())
+        for f, m in zip(files, made_by, strict=True):
+            claim(f.out, m, f.header())  # again under the lock: another command may have written
         jobs = [
             job
             for f in files

@@ -1,15 +1,18 @@
 """The JSONL results file of an evaluation and the summary beside it: who made them, reading the
 rows back, and appending one row so that a full disk never leaves a torn one.
 
-The summary (``NAME.summary.json``) records under ``made_by`` what made the rows: the env id
-and kwargs, the base seed, the row labels and the policy (a run's directory, a hash of its
-weights and the planner settings; or the expert). It is written before the first episode runs,
-so a results file of ours always has one, and a resume under another setting is refused
-naming what differs: rows resume by episode index alone, and another policy's rows would
-otherwise be reported under the new labels. The number of episodes is recorded but not
-compared: episode ``i`` always uses seed ``seed + i``, so a longer or shorter run resumes the
-same sequence. The summary also records its format (``RESULTS_FORMAT``; a summary of
-another is refused) and ``unrest.provenance``: the commit, the lock and the versions.
+The summary (``NAME.summary.json``) names its results file (``results``: ``NAME.json`` and
+``NAME.jsonl`` would share it, so a summary that names another file is refused, never taken
+over) and records under ``made_by`` what made the rows: the env id and kwargs, the base seed,
+the row labels and the policy (a run's directory, a hash of its weights and the planner
+settings; or the expert). It is written before the first episode runs, so a results file of
+ours always has one, and a resume under another setting is refused naming what differs: rows
+resume by episode index alone, and another policy's rows would otherwise be reported under the
+new labels. The number of episodes is recorded but not compared: episode ``i`` always uses
+seed ``seed + i``, so a longer or shorter run resumes the same sequence, and a row whose seed
+is not ``seed + i`` is refused as not ours (an edit). The summary also records its format
+(``RESULTS_FORMAT``; a summary of another is refused) and ``unrest.provenance``: the commit,
+the lock and the versions.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, TypeGuard
 
 from unrest.files import atomic_write_json
 from unrest.provenance import format_problem, provenance
@@ -43,8 +46,84 @@ def summary_head() -> dict[str, Any]:
     return {"format": RESULTS_FORMAT, "provenance": provenance()}
 
 
+RESULTS = "results"
+"""The summary key naming the results file it belongs to (summaries from before it name none)."""
+
+ROW_KEYS = ("seed", "return", "length")
+"""What every finished row of ours holds beside its episode; a failed row holds only the seed."""
+
+
 def summary_path(out: Path) -> Path:
     return out.with_suffix(".summary.json")
+
+
+def write_summary(out: Path, doc: dict[str, Any]) -> None:
+    """Write ``out``'s summary, naming ``out`` as the results file it belongs to."""
+    atomic_write_json(summary_path(out), {**doc, RESULTS: out.name})
+
+
+def _summary_doc(summary: Path) -> dict[str, Any] | None:
+    """The summary's document when it is one of ours (it has ``made_by``), else None."""
+    try:
+        doc = json.loads(summary.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return doc if isinstance(doc, dict) and isinstance(doc.get(MADE_BY), dict) else None
+
+
+def _owner(out: Path, doc: dict[str, Any]) -> str:
+    """The name of the results file ``doc`` (``out``'s summary) belongs to. A summary from
+    before summaries named their file belongs to ``out`` unless a sibling that shares it holds
+    rows (``a.jsonl`` beside ``a.json``): then it is that sibling's."""
+    named = doc.get(RESULTS)
+    if isinstance(named, str):
+        return named
+    summary = summary_path(out)
+    claimants = sorted(
+        p.name
+        for p in out.parent.iterdir()
+        if p not in (out, summary)
+        and summary_path(p) == summary
+        and p.is_file()
+        and p.stat().st_size > 0
+    )
+    return claimants[0] if claimants else out.name
+
+
+def _base_seed(path: Path) -> int | None:
+    """The seed of episode 0 of ``path``, from its summary's ``made_by``; None where the
+    summary is missing, not ours, or another file's."""
+    summary = summary_path(path)
+    doc = _summary_doc(summary) if summary.is_file() else None
+    if doc is None or _owner(path, doc) != path.name:
+        return None
+    seed = doc[MADE_BY].get("seed")
+    return seed if _is_int(seed) else None
+
+
+def _is_int(value: Any) -> TypeGuard[int]:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _row_problem(row: Any, base: int | None) -> str | None:
+    """Why ``row`` is not a row of ours (a file's edited or foreign line), else None."""
+    if not isinstance(row, dict):
+        return "not a JSON object"
+    episode = row.get("episode")
+    if not _is_int(episode) or episode < 0:
+        return "no episode index"
+    needed = ROW_KEYS[:1] if row.get("failed") is True else ROW_KEYS
+    missing = [k for k in needed if k not in row]
+    if missing:
+        return f"episode {episode} lacks {', '.join(missing)}"
+    if not _is_int(row["seed"]):
+        return f"episode {episode}'s seed {row['seed']!r} is not a whole number"
+    if base is not None and row["seed"] != base + episode:
+        return (
+            f"episode {episode} has seed {row['seed']}, but the file's episode i has seed "
+            f"{base} + i"
+        )
+    return None
 
 
 def _read_lines(path: Path) -> tuple[list[str], bool]:
@@ -68,23 +147,25 @@ def _read_lines(path: Path) -> tuple[list[str], bool]:
 def finished_episodes(path: Path) -> dict[int, dict[str, Any]]:
     """Episodes already in a JSONL results file (failed ones included; a later row of an
     episode supersedes an earlier one); a torn last line is left out. A line that is not one
-    of our rows raises :class:`ResultsError` naming it."""
+    of our rows raises :class:`ResultsError` naming it: not JSON, lacking a field every row
+    holds (``ROW_KEYS``), or an edited one whose seed is not the summary's ``seed`` + episode."""
     done: dict[int, dict[str, Any]] = {}
     if not path.is_file():
         return done
     lines, _ = _read_lines(path)
+    base = _base_seed(path)
     for number, line in enumerate(lines, 1):
         try:
             row = json.loads(line)
         except json.JSONDecodeError:
             row = None
-        episode = row.get("episode") if isinstance(row, dict) else None
-        if not isinstance(episode, int) or isinstance(episode, bool) or episode < 0:
+        problem = _row_problem(row, base)
+        if problem:
             raise ResultsError(
-                f"{path}: line {number} is not a result row of `unrest evaluate` "
-                f"({line[:60]!r}); choose another --out"
+                f"{path}: line {number} is not a result row of `unrest evaluate` ({problem}: "
+                f"{line[:60]!r}); remove the line, or choose another --out"
             )
-        done[episode] = row
+        done[row["episode"]] = row
     return done
 
 
@@ -100,25 +181,30 @@ def drop_torn_line(path: Path) -> None:
         log.warning("%s: dropped a torn last line (an interrupted write); resuming", path)
 
 
-def _ours(summary: Path) -> dict[str, Any] | None:
-    """The summary's record of what made the results file, None when there is no summary;
-    a file there that is not our summary is refused (and never overwritten)."""
+def _ours(out: Path) -> dict[str, Any] | None:
+    """The record of what made ``out``, from its summary; None when there is no summary. A file
+    there that is not our summary, or is another results file's, is refused (and never
+    overwritten)."""
+    summary = summary_path(out)
     if not summary.exists():
         return None
-    try:
-        doc = json.loads(summary.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        doc = None
-    if not (isinstance(doc, dict) and isinstance(doc.get(MADE_BY), dict)):
+    doc = _summary_doc(summary)
+    if doc is None:
         raise ResultsError(
             f"{summary}: exists and is not the summary of `unrest evaluate`; refusing to "
             "overwrite it: choose another --out"
+        )
+    owner = _owner(out, doc)
+    if owner != out.name:
+        raise ResultsError(
+            f"{summary}: is the summary of the results file {owner}, not of {out.name}; "
+            "refusing to overwrite it: choose another --out"
         )
     remedy = "evaluate into another --out, or delete the results file and its summary"
     problem = format_problem(summary, doc.get("format"), RESULTS_FORMAT, "results summary", remedy)
     if problem:
         raise ResultsError(problem)
-    return doc[MADE_BY]
+    return dict(doc[MADE_BY])
 
 
 def _differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
@@ -134,14 +220,12 @@ def _differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> 
     return names
 
 
-def claim(out: Path, made_by: dict[str, Any], header: dict[str, Any]) -> None:
-    """Check, before any episode runs, that ``out`` may take rows of ``made_by``: a new file,
-    or one of ours made by the same setting (its torn last line dropped); then record
-    ``made_by`` in the summary beside it."""
-    made_by = json.loads(json.dumps(made_by))  # as the summary will read back
+def check_claim(out: Path, made_by: dict[str, Any]) -> None:
+    """Every refusal of ``claim``, writing nothing: run before the file's lock is taken, so
+    that a refused command leaves not even a lock file."""
     if out.is_dir():
         raise ResultsError(f"{out}: is a directory; --out needs a JSONL file")
-    recorded = _ours(summary_path(out))
+    recorded = _ours(out)
     has_rows = out.is_file() and out.stat().st_size > 0
     if has_rows and recorded is None:
         raise ResultsError(
@@ -149,16 +233,24 @@ def claim(out: Path, made_by: dict[str, Any], header: dict[str, Any]) -> None:
             "it); choose another --out"
         )
     if has_rows and recorded is not None:
-        differs = _differences(recorded, made_by)
+        differs = _differences(recorded, json.loads(json.dumps(made_by)))
         if differs:
             raise ResultsError(
                 f"{out}: holds results of another setting ({'; '.join(differs)}); choose "
                 "another --out, or delete it and its summary"
             )
-        drop_torn_line(out)
         finished_episodes(out)  # refuse rows not ours before any episode runs
-    if recorded != made_by or not has_rows:
-        atomic_write_json(summary_path(out), {**header, MADE_BY: made_by})
+
+
+def claim(out: Path, made_by: dict[str, Any], header: dict[str, Any]) -> None:
+    """Check (``check_claim``), before any episode runs, that ``out`` may take rows of
+    ``made_by``: a new file, or one of ours made by the same setting; then drop its torn last
+    line and record ``made_by`` in the summary beside it."""
+    check_claim(out, made_by)
+    made_by = json.loads(json.dumps(made_by))  # as the summary will read back
+    drop_torn_line(out)
+    if _ours(out) != made_by or not (out.is_file() and out.stat().st_size > 0):
+        write_summary(out, {**header, MADE_BY: made_by})
 
 
 def open_rows(path: Path) -> BinaryIO:
