@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import logging
+import sys
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import typer
 
@@ -32,6 +34,18 @@ from unrest.config import (
     resolve_fit_config,
     trained_sections,
 )
+
+NprocOpt = Annotated[
+    int,
+    typer.Option(
+        "--nproc",
+        min=1,
+        help="train the return ensembles and decision models data-parallel on N local "
+        "processes (gloo on the CPU, NCCL with a GPU each; a batch size must be a multiple "
+        "of N); torchrun --nproc-per-node N --no-python unrest fit ... does the same, "
+        "across machines too",
+    ),
+]
 
 
 def _resolve(
@@ -89,16 +103,32 @@ def _fit_stages(
     steps: int | None,
     quiet: bool,
     data_options: tuple[list[str] | None, str | None, str | None],
+    nproc: int = 1,
 ) -> None:
+    from unrest.engine import distributed
     from unrest.methods import method_entry
-    from unrest.pipeline.fit import open_run, run_stage
+    from unrest.pipeline.fit import check_batches, open_run, run_stage
 
     cfg = _resolve(method, preset, config, assignments, seed, device, steps)
+    todo = stages or method_entry(cfg.method).stage_names
+    if nproc > 1:
+        check_batches(cfg, todo, nproc)  # one line here, not a traceback from each process
+        args = (stages, data, out, method, preset, config, assignments, seed, device, steps,
+                quiet, data_options)  # fmt: skip
+        distributed.launch(nproc, _fit_process, logging.getLogger().level, *args)
+        return
     dataset = load_data(data, *data_options)
     with open_run(cfg, dataset, out, progress=not quiet, stages=stages) as ctx:
-        for stage in stages or method_entry(cfg.method).stage_names:
+        for stage in todo:
             summary = run_stage(ctx, stage)
-            typer.echo(f"{stage}: done  {json.dumps(summary, default=str)[:300]}")
+            if distributed.is_main():
+                typer.echo(f"{stage}: done  {json.dumps(summary, default=str)[:300]}")
+
+
+def _fit_process(level: int, *args: Any) -> None:
+    """One process of ``--nproc N``: a fresh interpreter, so it sets up the log as ``main``."""
+    logging.basicConfig(level=level, format="%(message)s", stream=sys.stderr)
+    _fit_stages(*args)
 
 
 def _fit_command(name: str, stages: tuple[str, ...] | None, doc: str) -> None:
@@ -118,10 +148,11 @@ def _fit_command(name: str, stages: tuple[str, ...] | None, doc: str) -> None:
         action_low: ActionLowOpt = None,
         action_high: ActionHighOpt = None,
         quiet: QuietOpt = False,
+        nproc: NprocOpt = 1,
     ) -> None:
         _fit_stages(
             stages, data, out, method, preset, config, set_, seed, device, steps, quiet,
-            (keys, action_low, action_high),
+            (keys, action_low, action_high), nproc,
         )  # fmt: skip
 
     command.__doc__ = doc

@@ -4,6 +4,10 @@ Determinism: the batch and the dropout noise of step ``s`` are drawn from genera
 ``(seed, s)`` alone, so a run resumed from a checkpoint at step ``s`` draws exactly what the
 uninterrupted run would have drawn, and on CPU finishes with bit-identical weights.
 
+Data parallel: under a process group (``unrest.engine.distributed``) each rank's ``loss_fn``
+returns its shard's part of the batch's loss; DDP sums the gradients, rank 0 alone writes
+logs and checkpoints, and every rank resumes from the same checkpoint.
+
 Resumption: every ``checkpoint_every`` steps the model, optimiser and scheduler state go to
 ``checkpoints/NAME/step_XXXXXXXX/`` and a ``latest.json`` pointer is swapped in atomically;
 a checkpoint directory that the pointer does not name is an unfinished write and is ignored.
@@ -27,6 +31,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from unrest.config import TrainConfig
+from unrest.engine import distributed
 from unrest.engine.checkpoint import CheckpointError, load_tensors, save_tensors
 from unrest.files import atomic_write_json, read_json, refuse_links
 from unrest.threads import apply_thread_policy, training_work
@@ -37,7 +42,8 @@ TIMED_STEPS = 5
 """Steps timed at the start of a training to estimate the rest (a warning when over an hour)."""
 
 LossFn = Callable[[np.random.Generator], torch.Tensor]
-"""Draws a batch with the given generator and returns the scalar training loss."""
+"""Draws a batch with the given generator and returns the scalar training loss: under a
+process group, this rank's shard's part of it (``unrest.engine.distributed``)."""
 
 
 def derived_steps(cfg: TrainConfig, n_samples: int) -> int:
@@ -49,8 +55,11 @@ def derived_steps(cfg: TrainConfig, n_samples: int) -> int:
     return min(steps, cfg.max_steps) if cfg.max_steps > 0 else steps
 
 
-def step_seed(seed: int, step: int) -> int:
-    return int(np.random.SeedSequence([seed, step]).generate_state(1)[0])
+def step_seed(seed: int, step: int, rank: int = 0) -> int:
+    # Rank 0 draws the one-process run's noise; the other ranks their own, so that their rows'
+    # dropout masks are no copies of rank 0's.
+    key = [seed, step] if rank == 0 else [seed, step, rank]
+    return int(np.random.SeedSequence(key).generate_state(1)[0])
 
 
 def make_optimizer(module: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
@@ -206,6 +215,53 @@ def _trim_csv(path: Path, up_to_step: int) -> None:
         csv.writer(f).writerows(kept)
 
 
+class _Logs:
+    """The CSV log and TensorBoard of one training; on ranks other than 0, nothing."""
+
+    def __init__(self, work_dir: Path, name: str, start: int) -> None:
+        self.enabled = distributed.is_main()
+        if not self.enabled:
+            return
+        path = refuse_links(work_dir, work_dir / "logs" / f"{name}.csv")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _trim_csv(path, start)
+        new = not path.is_file()
+        self.file = path.open("a", newline="")
+        self.csv = csv.writer(self.file)
+        if new:
+            self.csv.writerow(["step", "loss", "lr", "seconds"])
+        from torch.utils.tensorboard import SummaryWriter
+
+        tensorboard = refuse_links(work_dir, work_dir / "tensorboard" / name)
+        self.writer = SummaryWriter(str(tensorboard), purge_step=start)
+
+    def write(self, step: int, loss: float, lr: float, seconds: float) -> None:
+        if not self.enabled:
+            return
+        self.csv.writerow([step, f"{loss:.6g}", f"{lr:.6g}", f"{seconds:.2f}"])
+        self.file.flush()
+        self.writer.add_scalar("loss", loss, step)
+        self.writer.add_scalar("lr", lr, step)
+
+    def close(self) -> None:
+        if self.enabled:
+            self.writer.close()
+            self.file.close()
+
+
+class _Step(nn.Module):
+    """What DDP wraps: a forward that is the whole loss, since the models' losses are methods
+    (``model.loss``) that DDP's forward would not see."""
+
+    def __init__(self, module: nn.Module, loss_fn: LossFn) -> None:
+        super().__init__()
+        self.module = module
+        self.loss_fn = loss_fn
+
+    def forward(self, rng: np.random.Generator) -> torch.Tensor:
+        return self.loss_fn(rng)
+
+
 def train(
     module: nn.Module,
     loss_fn: LossFn,
@@ -223,74 +279,62 @@ def train(
     ``stop_after`` ends the call early after that many steps (as an interruption would),
     leaving a resumable checkpoint; tests use it.
     """
-    apply_thread_policy(training_work(module, cfg.batch_size))
+    world, rank, main = distributed.world(), distributed.rank(), distributed.is_main()
+    distributed.check_batch(cfg.batch_size)
+    apply_thread_policy(training_work(module, cfg.batch_size // world))
     device = next(module.parameters()).device
     total = derived_steps(cfg, n_samples)
     opt = make_optimizer(module, cfg)
     sched = warmup_scheduler(opt, cfg.warmup_steps)
     ckpts = Checkpoints(refuse_links(work_dir, work_dir / "checkpoints" / name))
-    start = ckpts.restore(module, opt, sched, device)
+    start = ckpts.restore(module, opt, sched, device)  # every rank reads the same checkpoint
     if start >= total:  # checkpoints are taken before the end only
         raise CheckpointError(
             f"{ckpts.root}: a checkpoint at step {start} of {total}; delete it to retrain"
         )
-    log_path = refuse_links(work_dir, work_dir / "logs" / f"{name}.csv")
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    _trim_csv(log_path, start)
-    new_log = not log_path.is_file()
-    from torch.utils.tensorboard import SummaryWriter
-
-    tensorboard = refuse_links(work_dir, work_dir / "tensorboard" / name)
-    writer = SummaryWriter(str(tensorboard), purge_step=start)
+    step_loss = distributed.data_parallel(_Step(module, loss_fn), device)
+    logs = _Logs(work_dir, name, start)
     t0 = time.perf_counter()
     loss_value = float("nan")
     module.train()
     end = total if stop_after is None else min(total, start + stop_after)
     try:
-        with log_path.open("a", newline="") as log_file:
-            log = csv.writer(log_file)
-            if new_log:
-                log.writerow(["step", "loss", "lr", "seconds"])
-            bar = tqdm(
-                range(start, end),
-                initial=start,
-                total=total,
-                desc=name,
-                disable=not progress,
-                leave=False,
-                dynamic_ncols=True,
-            )
-            for step in bar:
-                torch.manual_seed(step_seed(seed, step))
-                rng = np.random.default_rng([seed, step])
-                loss = loss_fn(rng)
-                if not torch.isfinite(loss):
-                    raise FloatingPointError(f"{name}: loss became {loss.item()} at step {step}")
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
-                opt.step()
-                sched.step()
-                done = step + 1
-                if done % cfg.log_every == 0 or done == total:
-                    loss_value = loss.item()
-                    lr = opt.param_groups[0]["lr"]
-                    log.writerow(
-                        [done, f"{loss_value:.6g}", f"{lr:.6g}", f"{time.perf_counter() - t0:.2f}"]
-                    )
-                    log_file.flush()
-                    writer.add_scalar("loss", loss_value, done)
-                    writer.add_scalar("lr", lr, done)
-                    bar.set_postfix(loss=f"{loss_value:.4f}")
-                if done - start == TIMED_STEPS and done < total:
-                    _log_estimate(name, total - done, (time.perf_counter() - t0) / TIMED_STEPS)
-                if done % cfg.checkpoint_every == 0 and done < total:
-                    ckpts.save(done, module, opt, sched, loss.item())
-            if end < total:
-                ckpts.save(end, module, opt, sched, loss_value)
+        bar = tqdm(
+            range(start, end),
+            initial=start,
+            total=total,
+            desc=name,
+            disable=not (progress and main),
+            leave=False,
+            dynamic_ncols=True,
+        )
+        for step in bar:
+            torch.manual_seed(step_seed(seed, step, rank))
+            rng = np.random.default_rng([seed, step])  # the same batch on every rank
+            loss = step_loss(rng)
+            batch_loss = distributed.total(loss)  # every rank sees it: all stop alike
+            if not torch.isfinite(batch_loss):
+                raise FloatingPointError(f"{name}: loss became {batch_loss.item()} at step {step}")
+            opt.zero_grad(set_to_none=True)
+            # DDP averages the ranks' gradients; their sum is the batch's.
+            (loss * world).backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(module.parameters(), cfg.grad_clip)
+            opt.step()
+            sched.step()
+            done = step + 1
+            if done % cfg.log_every == 0 or done == total:
+                loss_value = batch_loss.item()
+                logs.write(done, loss_value, opt.param_groups[0]["lr"], time.perf_counter() - t0)
+                bar.set_postfix(loss=f"{loss_value:.4f}")
+            if main and done - start == TIMED_STEPS and done < total:
+                _log_estimate(name, total - done, (time.perf_counter() - t0) / TIMED_STEPS)
+            if main and done % cfg.checkpoint_every == 0 and done < total:
+                ckpts.save(done, module, opt, sched, batch_loss.item())
+        if main and end < total:
+            ckpts.save(end, module, opt, sched, loss_value)
     finally:
-        writer.close()
+        logs.close()
     return TrainResult(
         steps=end, final_loss=loss_value, resumed_from=start, seconds=time.perf_counter() - t0
     )
@@ -312,4 +356,6 @@ def _log_estimate(name: str, remaining: int, seconds_per_step: float) -> None:
 
 
 def clear_checkpoints(work_dir: Path, name: str) -> None:
+    if not distributed.is_main():
+        return  # rank 0 owns the files; the others read the checkpoints at the start only
     shutil.rmtree(refuse_links(work_dir, work_dir / "checkpoints" / name), ignore_errors=True)

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from unrest.data.windows import PackedDataset, WindowIndex, gather, window_index
+from unrest.engine.distributed import shard
 
 
 @dataclass(frozen=True)
@@ -27,6 +28,12 @@ def random_windows(
 ) -> WindowIndex:
     starts = rng.integers(0, packed.n_steps, size=batch)
     return window_index(packed, starts, context)
+
+
+def shard_windows(w: WindowIndex) -> WindowIndex:
+    """This rank's block of a batch's windows (all of them in one process). The loss still
+    divides by the whole batch's weight, which the caller reads off ``w`` before."""
+    return WindowIndex(index=shard(w.index), mask=shard(w.mask))
 
 
 def to_tensor(x: np.ndarray, device: torch.device) -> torch.Tensor:

@@ -140,7 +140,11 @@ def _policy(
     **kw: Any,
 ) -> Stage:
     return Stage(
-        "policy", PolicyStage(condition, labels, **kw), sections, train=lambda c: c.policy.train
+        "policy",
+        PolicyStage(condition, labels, **kw),
+        sections,
+        train=lambda c: c.policy.train,
+        data_parallel=True,
     )
 
 
@@ -163,7 +167,13 @@ UNREST = register(
     MethodEntry(
         "unrest",
         (
-            Stage("returns", stage_returns, ("returns",), train=lambda c: c.returns.train),
+            Stage(
+                "returns",
+                stage_returns,
+                ("returns",),
+                train=lambda c: c.returns.train,
+                data_parallel=True,
+            ),
             Stage("uncertainty", stage_uncertainty, ("returns", "segmentation")),
             _policy("segmented", segmented_labels, ("returns", "segmentation", "policy")),
             Stage(

@@ -11,10 +11,12 @@ import torch
 
 from unrest.data.windows import timestep_quantiles
 from unrest.engine.checkpoint import save_model
+from unrest.engine.distributed import is_main, shard
 from unrest.engine.trainer import clear_checkpoints, train
 from unrest.methods.batches import (
     StepLabels,
     random_windows,
+    shard_windows,
     to_tensor,
     window_tensors,
 )
@@ -124,7 +126,11 @@ def train_decision_model(
         weight = base * step_filter.astype(np.float32)
 
     def loss_fn(rng: np.random.Generator) -> torch.Tensor:
-        w = random_windows(packed, rng, p.train.batch_size, p.context)
+        full = random_windows(packed, rng, p.train.batch_size, p.context)
+        weights = to_tensor(full.mask.astype(np.float32), ctx.device)
+        if weight is not None:
+            weights = weights * to_tensor(weight[full.index], ctx.device)
+        w = shard_windows(full)
         batch = window_tensors(packed, w, ctx.device)
         kwargs: dict[str, torch.Tensor] = {}
         if spec.condition == "segmented":
@@ -143,10 +149,7 @@ def train_decision_model(
             )
         pred = model(batch["states"], batch["actions"], **kwargs)
         targets = to_tensor(packed.action_targets[w.index], ctx.device)
-        weights = batch["mask"]
-        if weight is not None:
-            weights = weights * to_tensor(weight[w.index], ctx.device)
-        return model.loss(pred, targets, weights)
+        return model.loss(pred, targets, shard(weights), total=weights.sum())
 
     result = train(
         model,
@@ -158,7 +161,8 @@ def train_decision_model(
         seed=ctx.config.seed + 11,
         progress=ctx.progress,
     )
-    save_model(directory, name, model, asdict(spec), model_extra(ctx))
+    if is_main():
+        save_model(directory, name, model, asdict(spec), model_extra(ctx))
     clear_checkpoints(directory, name)
     return {"steps": result.steps, "final_loss": result.final_loss, "seconds": result.seconds}
 
@@ -179,7 +183,8 @@ class PolicyStage:
         if spec.use_global_return:
             # Where training data is dense at each timestep: the planner's default target.
             table = timestep_quantiles(labels.global_condition, ctx.packed.timestep)
-            save_npz(ctx.stage_dir("policy") / GLOBAL_TARGETS, {"quantiles": table})
+            if is_main():
+                save_npz(ctx.stage_dir("policy") / GLOBAL_TARGETS, {"quantiles": table})
         summary = {"policy": train_decision_model(ctx, spec, labels, "policy")}
         separate = ctx.config.policy.uncertain_policy == "separate_bc"
         if self.condition == "segmented" and separate:

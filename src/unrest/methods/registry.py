@@ -58,12 +58,15 @@ class Stage:
     """One stage of a method: ``RUN/name/`` holds its artifacts, ``config.json`` and
     ``done.json``; ``run(ctx)`` trains or computes them and returns the summary. ``train``
     gives the ``TrainConfig`` of its training (or a fixed number of steps) for the plan that
-    ``unrest fit`` logs; None where the stage trains nothing."""
+    ``unrest fit`` logs; None where the stage trains nothing. ``data_parallel``: every rank of
+    a process group runs it, each on its shard of every batch (``unrest.engine.distributed``);
+    rank 0 runs the other stages alone."""
 
     name: str
     run: Callable[[FitContext], dict[str, Any]]
     sections: Sections
     train: Callable[[FitConfig], TrainConfig | int] | None = None
+    data_parallel: bool = False
 
     def depends_on(self, config: FitConfig) -> tuple[str, ...]:
         return self.sections(config) if callable(self.sections) else self.sections

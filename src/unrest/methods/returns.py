@@ -12,10 +12,12 @@ import numpy as np
 import torch
 
 from unrest.engine.checkpoint import save_model
+from unrest.engine.distributed import is_main, shard
 from unrest.engine.trainer import clear_checkpoints, train
 from unrest.files import atomic_write_json, read_json
 from unrest.methods.batches import (
     random_windows,
+    shard_windows,
     to_tensor,
     window_tensors,
 )
@@ -86,17 +88,22 @@ def stage_returns(ctx: FitContext) -> dict[str, Any]:
     }
 
     def loss_fn(rng: np.random.Generator) -> torch.Tensor:
-        w = random_windows(ctx.packed, rng, cfg.train.batch_size, cfg.context)
+        full = random_windows(ctx.packed, rng, cfg.train.batch_size, cfg.context)
+        mask = to_tensor(full.mask.astype(np.float32), ctx.device)  # [B, L] of the whole batch
+        w = shard_windows(full)
         batch = window_tensors(ctx.packed, w, ctx.device)
         y = to_tensor(targets[w.index], ctx.device)
-        starts = w.index[:, 0]
-        total = torch.zeros((), device=ctx.device)
+        starts = full.index[:, 0]
+        loss = torch.zeros((), device=ctx.device)
         for name in ("a", "s"):
             model = models[name]
             member = to_tensor(masks[name][:, starts].astype(np.float32), ctx.device)  # [K, B]
-            weights = member[:, :, None] * batch["mask"][None]  # [K, B, L]
-            total = total + model.loss(batch["states"], batch["actions"], y, weights)  # type: ignore[operator]
-        return total
+            weights = member[:, :, None] * mask[None]  # [K, B, L]
+            loss = loss + model.loss(  # type: ignore[operator]
+                batch["states"], batch["actions"], y, shard(weights, dim=1),
+                total=weights.sum(dim=(1, 2)),
+            )  # fmt: skip
+        return loss
 
     result = train(
         models,
@@ -111,7 +118,8 @@ def stage_returns(ctx: FitContext) -> dict[str, Any]:
     for name in ("a", "s"):
         model = models[name]
         assert isinstance(model, ReturnTransformer)
-        save_model(directory, f"model_{name}", model, asdict(model.spec), model_extra(ctx))
+        if is_main():
+            save_model(directory, f"model_{name}", model, asdict(model.spec), model_extra(ctx))
     clear_checkpoints(directory, "returns")
     return {"steps": result.steps, "final_loss": result.final_loss, "seconds": result.seconds}
 

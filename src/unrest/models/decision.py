@@ -172,11 +172,15 @@ class DecisionTransformer(nn.Module):
         predictions: torch.Tensor,  # [B, T, act_dim]
         targets: torch.Tensor,  # [B, T, act_dim] in [-1, 1], or [B, T] int64 if discrete
         weights: torch.Tensor,  # [B, T] padding mask, times optional per-step weights
+        total: torch.Tensor | None = None,  # the weight the mean divides by; default weights'
     ) -> torch.Tensor:
+        """The weighted mean loss. A data-parallel shard passes its whole batch's ``total``
+        weight, so that the shards' losses add up to the batch's."""
         if self.spec.discrete:
             per_step = F.cross_entropy(
                 predictions.flatten(0, 1), targets.flatten(), reduction="none"
             ).view_as(weights)
         else:
             per_step = ((predictions - targets) ** 2).mean(dim=-1)
-        return (per_step * weights).sum() / weights.sum().clamp_min(1.0)
+        total = weights.sum() if total is None else total
+        return (per_step * weights).sum() / total.clamp_min(1.0)

@@ -115,12 +115,16 @@ class ReturnTransformer(nn.Module):
         targets: torch.Tensor,  # [B, T] raw returns
         weights: torch.Tensor,  # [K, B, T] padding mask x per-member bootstrap mask
         spans: torch.Tensor | None = None,  # [B, T]
+        total: torch.Tensor | None = None,  # [K] what each mean divides by; default weights'
     ) -> torch.Tensor:
-        """Sum over members of each member's mean NLL on its own windows."""
+        """Sum over members of each member's mean NLL on its own windows. A data-parallel
+        shard passes its whole batch's ``total`` weights, so that the shards' losses add up to
+        the batch's."""
         mean, log_var = self(states, actions, spans)
         z = (targets - self.spec.target_mean) / self.spec.target_std
         nll = gaussian_nll(mean, log_var, z.unsqueeze(0))
-        per_member = (nll * weights).sum(dim=(1, 2)) / weights.sum(dim=(1, 2)).clamp_min(1.0)
+        total = weights.sum(dim=(1, 2)) if total is None else total
+        per_member = (nll * weights).sum(dim=(1, 2)) / total.clamp_min(1.0)
         return per_member.sum()
 
     def predict(

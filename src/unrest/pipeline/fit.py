@@ -10,6 +10,11 @@ Each stage runs in its own sub-directory of the run directory.
 A stage is finished when its ``done.json`` exists; re-running ``fit`` skips finished stages
 and resumes an unfinished one from its last checkpoint. A stage refuses to continue in a
 directory made with a different configuration, rather than mixing two runs.
+
+Under a process group (torchrun, ``unrest fit --nproc N``) every rank runs the data-parallel
+stages (the return ensembles, the decision models), each on its shard of every batch; rank 0
+runs the others alone while the rest wait, and alone checks, locks and writes the run
+directory.
 """
 
 from __future__ import annotations
@@ -20,10 +25,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from unrest.config import FitConfig
+import torch
+
+from unrest.config import FitConfig, TrainConfig
 from unrest.config.memory import check_fits
 from unrest.data.episode import EpisodeDataset
-from unrest.data.windows import PackedDataset, pack
+from unrest.data.windows import pack
+from unrest.engine import distributed
 from unrest.engine.inference import available_memory, resolve_device
 from unrest.methods import FitContext, MethodEntry, method_entry
 from unrest.runs import (
@@ -59,6 +67,16 @@ def _log_plan(config: FitConfig, n_samples: int) -> None:
     )
 
 
+def check_batches(config: FitConfig, stages: tuple[str, ...], nproc: int) -> None:
+    """Refuse, before anything trains, a data-parallel stage's batch that ``nproc`` processes
+    cannot share equally."""
+    entry = method_entry(config.method)
+    for stage in map(entry.stage, stages):
+        plan = stage.train(config) if stage.train is not None else None
+        if stage.data_parallel and isinstance(plan, TrainConfig):
+            distributed.check_batch(plan.batch_size, nproc)
+
+
 @contextlib.contextmanager
 def _fitting(
     config: FitConfig,
@@ -67,6 +85,7 @@ def _fitting(
     progress: bool,
     stages: tuple[str, ...] | None,
     lock: bool,
+    device: torch.device,
 ) -> Iterator[FitContext]:
     """The context of fitting ``stages`` of the run, once every refusal has been checked: the
     data is packed once, the run directory checked before anything is written (so a refused
@@ -76,15 +95,22 @@ def _fitting(
     for stage in stages or ():
         entry.stage(stage)  # a stage the method lacks is refused, naming its stages
     todo = stages or entry.stage_names
-    check_fits(
-        config,
-        todo,
-        dataset.obs_dim,
-        dataset.action_spec.model_dim,
-        available_memory(resolve_device(config.device)),
-    )
+    check_batches(config, todo, distributed.world())
+    check_fits(config, todo, dataset.obs_dim, dataset.action_spec.model_dim,
+               available_memory(device))  # fmt: skip
     norm = dataset.norm_stats()
     packed = pack(dataset, norm)
+    ctx = FitContext(
+        config=config,
+        run_dir=run_dir,
+        dataset=dataset,
+        packed=packed,
+        device=device,
+        progress=progress and distributed.is_main(),
+    )
+    if not distributed.is_main():  # rank 0 checks and writes the run directory for all
+        yield ctx
+        return
     doc = data_document(dataset, norm, packed)
     check_run(run_dir, config, doc, entry.stage_configs(config), todo)
     with lock_run(run_dir) if lock else contextlib.nullcontext():
@@ -92,20 +118,7 @@ def _fitting(
             check_run(run_dir, config, doc, entry.stage_configs(config), todo)
         _log_plan(config, packed.n_steps)
         write_run_documents(run_dir, config, dataset.name, doc, (dataset.source, dataset.env_id))
-        yield _context(config, dataset, run_dir, packed, progress)
-
-
-def _context(
-    config: FitConfig, dataset: EpisodeDataset, run_dir: Path, packed: PackedDataset, progress: bool
-) -> FitContext:
-    return FitContext(
-        config=config,
-        run_dir=run_dir,
-        dataset=dataset,
-        packed=packed,
-        device=resolve_device(config.device),
-        progress=progress,
-    )
+        yield ctx
 
 
 def prepare_run(
@@ -118,7 +131,8 @@ def prepare_run(
     """Check that ``stages`` (default: every stage of the method) may run in ``run_dir``, and
     only then write ``run.json`` and ``data.json``; pack the data for the stages and log the
     training plan. No lock is held: ``open_run`` holds one."""
-    with _fitting(config, dataset, run_dir, progress, stages, lock=False) as ctx:
+    device = resolve_device(config.device)
+    with _fitting(config, dataset, run_dir, progress, stages, lock=False, device=device) as ctx:
         return ctx
 
 
@@ -131,8 +145,12 @@ def open_run(
     stages: tuple[str, ...] | None = None,
 ) -> Iterator[FitContext]:
     """``prepare_run`` holding the run directory's lock for the block, so that a second
-    command on the directory fails at once, naming this one."""
-    with _fitting(config, dataset, run_dir, progress, stages, lock=True) as ctx:
+    command on the directory fails at once, naming this one; in the process group that the
+    environment names (torchrun's, ``unrest fit --nproc N``'s), if any."""
+    with (
+        distributed.process_group(resolve_device(config.device)) as device,
+        _fitting(config, dataset, run_dir, progress, stages, lock=True, device=device) as ctx,
+    ):
         yield ctx
 
 
@@ -140,11 +158,20 @@ def run_stage(ctx: FitContext, stage: str) -> dict[str, Any]:
     """Run one stage unless finished; returns its ``done.json`` summary."""
     entry: MethodEntry = method_entry(ctx.config.method)
     step = entry.stage(stage)
-    require_earlier(ctx.run_dir, entry.stage_names, stage)
-    if begin_stage(ctx.run_dir, stage, step.config(ctx.config)):
-        log.info("stage %s: running", stage)
-        summary = step.run(ctx)
-        finish_stage(ctx.run_dir, stage, summary)
+    main = distributed.is_main()
+    if main:
+        require_earlier(ctx.run_dir, entry.stage_names, stage)
+    if distributed.from_main(main and begin_stage(ctx.run_dir, stage, step.config(ctx.config))):
+        if main:
+            log.info("stage %s: running", stage)
+        if step.data_parallel:
+            summary = step.run(ctx)
+        elif main:
+            with distributed.solo():
+                summary = step.run(ctx)
+        if main:
+            finish_stage(ctx.run_dir, stage, summary)
+        distributed.barrier()  # the next stage reads what this one wrote
     return stage_summary(ctx.run_dir, stage)
 
 
