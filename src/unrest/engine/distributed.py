@@ -107,13 +107,13 @@ def solo() -> Iterator[None]:
 
 
 def data_parallel(module: nn.Module, device: torch.device) -> nn.Module:
-    """``module`` under DDP when there are several ranks, else itself. Unused parameters are
-    looked for because a decision model's condition may leave some unread; DDP leaves their
-    gradient None, as one process does, so AdamW skips them alike."""
+    """``module`` under DDP when there are several ranks, else itself. The models build only
+    the parameters they read, so DDP does not look for unused ones (an extra pass over the
+    graph every step); one left without a gradient fails the next step, naming it."""
     if world() == 1:
         return module
     ids = [device] if device.type == "cuda" else None
-    return nn.parallel.DistributedDataParallel(module, device_ids=ids, find_unused_parameters=True)
+    return nn.parallel.DistributedDataParallel(module, device_ids=ids)
 
 
 @contextlib.contextmanager
