@@ -57,19 +57,22 @@ def _losses(path: Path) -> list[tuple[int, float]]:
         return [(int(row["step"]), float(row["loss"])) for row in csv.DictReader(f)]
 
 
-def _same_losses(one: Path, two: Path) -> None:
+def _same_losses(one: Path, two: Path) -> float:
+    """Every logged loss within the tolerance; the largest relative difference."""
     a, b = _losses(one), _losses(two)
     assert [s for s, _ in a] == [s for s, _ in b] == list(range(1, STEPS + 1))
     for (step, x), (_, y) in zip(a, b, strict=True):
         digit = 10 ** (math.floor(math.log10(abs(y))) - 5)  # one unit of the 6th digit
         assert abs(x - y) <= LOSS_RTOL * abs(y) + digit, (one.name, step, x, y)
+    return max(abs(x - y) / abs(y) for (_, x), (_, y) in zip(a, b, strict=True))
 
 
-def _same_weights(one: Path, two: Path) -> float:
-    """Same tensor names and shapes, weights within the tolerance; the largest difference."""
+def _same_weights(one: Path, two: Path) -> tuple[float, float]:
+    """Same tensor names and shapes, weights within the tolerance; the largest difference
+    outside the key biases and in them."""
     a, b = load_tensors(one, torch.device("cpu")), load_tensors(two, torch.device("cpu"))
     assert {k: v.shape for k, v in a.items()} == {k: v.shape for k, v in b.items()}
-    largest = 0.0
+    largest = keys = 0.0
     for name, x in a.items():
         y = b[name]
         if name.endswith("qkv.bias"):  # [..., 3 * n_embd]: queries, keys, values
@@ -77,10 +80,11 @@ def _same_weights(one: Path, two: Path) -> float:
             key = torch.zeros(3 * d, dtype=torch.bool)
             key[d : 2 * d] = True
             assert torch.allclose(x[..., key], y[..., key], rtol=0, atol=KEY_BIAS_ATOL), name
+            keys = max(keys, float((x[..., key] - y[..., key]).abs().max()))
             x, y = x[..., ~key], y[..., ~key]
         torch.testing.assert_close(x, y, rtol=WEIGHT_RTOL, atol=WEIGHT_ATOL, msg=name)
         largest = max(largest, float((x - y).abs().max()))
-    return largest
+    return largest, keys
 
 
 def _files(run: Path) -> list[Path]:
@@ -97,8 +101,12 @@ def test_two_processes_follow_one_and_resume_its_checkpoint(tmp_path: Path) -> N
     _fit(str(one / "dt"), "dt", ("policy",))
     distributed.launch(2, _fit, str(two / "dt"), "dt", ("policy",))
 
-    _same_losses(one / "unrest/returns/logs/returns.csv", two / "unrest/returns/logs/returns.csv")
-    _same_losses(one / "dt/policy/logs/policy.csv", two / "dt/policy/logs/policy.csv")
+    losses = [
+        _same_losses(
+            one / "unrest/returns/logs/returns.csv", two / "unrest/returns/logs/returns.csv"
+        ),
+        _same_losses(one / "dt/policy/logs/policy.csv", two / "dt/policy/logs/policy.csv"),
+    ]
     models = [f"unrest/returns/model_{m}.safetensors" for m in "as"]
     diffs = [_same_weights(one / model, two / model) for model in models]
     diffs.append(
@@ -121,11 +129,16 @@ def test_two_processes_follow_one_and_resume_its_checkpoint(tmp_path: Path) -> N
         (resumed / "policy" / name).unlink(missing_ok=True)
     assert (resumed / "policy/checkpoints/policy/latest.json").is_file()
     distributed.launch(2, _fit, str(resumed), "dt", ("policy",))
-    _same_losses(one / "dt/policy/logs/policy.csv", resumed / "policy/logs/policy.csv")
+    losses.append(
+        _same_losses(one / "dt/policy/logs/policy.csv", resumed / "policy/logs/policy.csv")
+    )
     diffs.append(
         _same_weights(one / "dt/policy/policy.safetensors", resumed / "policy/policy.safetensors")
     )
-    print(f"largest weight difference outside key biases: {max(diffs):.3g}")
+    print(
+        f"largest relative loss difference {max(losses):.3g}; largest weight difference "
+        f"{max(d for d, _ in diffs):.3g}, in key biases {max(k for _, k in diffs):.3g}"
+    )
 
 
 def test_a_batch_that_does_not_split_is_refused() -> None:
