@@ -105,14 +105,21 @@ def _fit_stages(
     data_options: tuple[list[str] | None, str | None, str | None],
     nproc: int = 1,
 ) -> None:
+    import torch
+
     from unrest.engine import distributed
+    from unrest.engine.inference import resolve_device
     from unrest.methods import method_entry
     from unrest.pipeline.fit import check_batches, open_run, run_stage
 
     cfg = _resolve(method, preset, config, assignments, seed, device, steps)
     todo = stages or method_entry(cfg.method).stage_names
     if nproc > 1:
-        check_batches(cfg, todo, nproc)  # one line here, not a traceback from each process
+        # Refused here in one line, not in a traceback from each process.
+        check_batches(cfg, todo, nproc)
+        gpus = torch.cuda.device_count() if resolve_device(cfg.device).type == "cuda" else nproc
+        if nproc > gpus:
+            raise ConfigError(f"--nproc {nproc}: {gpus} CUDA GPU(s) here, one for each process")
         args = (stages, data, out, method, preset, config, assignments, seed, device, steps,
                 quiet, data_options)  # fmt: skip
         distributed.launch(nproc, _fit_process, logging.getLogger().level, *args)
