@@ -93,8 +93,10 @@ def atomic_path(path: Path) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
-        follow_umask(Path(tmp))
         yield Path(tmp)
+        # After the block, not before: a writer may replace the file it is given by one of its
+        # own (safetensors' save_file leaves a 0600 file in its place).
+        follow_umask(Path(tmp))
         os.replace(tmp, path)
     except BaseException as e:
         Path(tmp).unlink(missing_ok=True)

@@ -44,7 +44,10 @@ def format_problem(path: Path, found: Any, expected: int, what: str, remedy: str
 def _git(*args: str) -> str | None:
     try:
         out = subprocess.run(
-            ["git", "-C", str(SOURCE_ROOT), *args],
+            # No optional locks: `git status` would otherwise refresh the index under
+            # index.lock, colliding with the user's own git commands, and a git killed mid-write
+            # (SIGXFSZ past a file-size limit) would leave the lock behind.
+            ["git", "--no-optional-locks", "-C", str(SOURCE_ROOT), *args],
             capture_output=True,
             text=True,
             timeout=10,

@@ -35,6 +35,7 @@ import functools
 import hashlib
 import io
 import json
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
@@ -236,7 +237,7 @@ def run_config(run_dir: Path, config_cls: type[FitConfig] = FitConfig) -> FitCon
     (``unrest.methods.config_class``)."""
     doc = read_run_document(run_dir)
     try:
-        return from_dict(config_cls, doc["config"])
+        return from_dict(config_cls, doc["config"], MAX_SPEC_INT)
     except ConfigError as e:
         raise RunDirError(f"{Path(run_dir) / 'run.json'}: {e}") from None
 
@@ -383,8 +384,16 @@ def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
 def load_npz(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise RunDirError(f"missing file: {path}")
-    with np.load(path, allow_pickle=False) as f:
-        return {k: f[k] for k in f.files}
+    # A torn, edited or foreign file: numpy raises ValueError (object arrays, which would need
+    # unpickling; a bad header), zipfile its BadZipFile, a short read EOFError.
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            return {k: f[k] for k in f.files}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+        raise RunDirError(
+            f"{path}: not an npz of plain arrays, torn or edited ({type(e).__name__}: {e}); "
+            "fit it again into a new --out"
+        ) from None
 
 
 def load_labels(run_dir: Path) -> dict[str, np.ndarray]:

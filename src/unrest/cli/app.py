@@ -29,7 +29,21 @@ CONFIG_EPILOG = "Configuration keys for --set KEY=VALUE and --config FILE:\n\n" 
 
 # A full disk, a read-only filesystem or a directory without write permission: the user's
 # to fix, not a bug, so one line naming the path rather than a traceback.
-_DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EACCES, errno.EDQUOT})
+# A file over the size limit (RLIMIT_FSIZE: Python ignores SIGXFSZ, so the write fails with
+# EFBIG) is the same. So is a file where a directory belongs (ENOTDIR, EEXIST from mkdir) or
+# the reverse (EISDIR): a run directory's folder replaced by a file.
+_DISK_ERRNOS = frozenset(
+    {
+        errno.ENOSPC,
+        errno.EROFS,
+        errno.EACCES,
+        errno.EDQUOT,
+        errno.EFBIG,
+        errno.ENOTDIR,
+        errno.EEXIST,
+        errno.EISDIR,
+    }
+)
 
 
 def _user_errors() -> tuple[type[BaseException], ...]:
@@ -49,16 +63,20 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     )
 
 
-def guard(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn user errors into one clear line and exit status 2, and Ctrl-C into one line and
-    the shell's status for SIGINT, 130: every command resumes where it was interrupted."""
+RESUMES = "interrupted; re-run the same command to resume"
+
+
+def guard(fn: Callable[..., Any], interrupted: str = RESUMES) -> Callable[..., Any]:
+    """Turn user errors into one clear line and exit status 2, and Ctrl-C into the line
+    ``interrupted`` and the shell's status for SIGINT, 130 (the default line for the commands
+    that resume where they were interrupted)."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return fn(*args, **kwargs)
         except KeyboardInterrupt:
-            typer.echo("interrupted; re-run the same command to resume", err=True)
+            typer.echo(interrupted, err=True)
             raise typer.Exit(code=130) from None
         except _user_errors() as e:
             message = e.args[0] if isinstance(e, KeyError) and e.args else e

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 from typing import Annotated
@@ -22,7 +23,8 @@ from unrest.cli.options import (
 
 
 @app.command()
-@guard
+# The dataset is written whole at the end, so an interrupted collect has nothing to resume.
+@functools.partial(guard, interrupted="interrupted; nothing was written (collect starts over)")
 def collect(
     env: Annotated[
         str,
@@ -40,14 +42,9 @@ def collect(
     """Roll an env's expert out and write the episodes as a dataset."""
     from unrest.pipeline.collect import collect_dataset
 
+    kwargs = env_kwargs_of(env_kwargs, env)
     path = collect_dataset(
-        env,
-        episodes,
-        out,
-        seed=seed,
-        workers=workers,
-        progress=not quiet,
-        env_kwargs=env_kwargs_of(env_kwargs),
+        env, episodes, out, seed=seed, workers=workers, progress=not quiet, env_kwargs=kwargs
     )
     typer.echo(f"wrote {path}")
 

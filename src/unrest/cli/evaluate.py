@@ -85,7 +85,12 @@ def evaluate(
     from unrest.evaluation.evaluate import evaluate as run_evaluation
     from unrest.evaluation.jobs import PolicyRecipe
 
+    kwargs = env_kwargs_of(env_kwargs, env)  # before a run is loaded or a results file opened
     if policy == "expert":
+        # The expert is the env's own: a --run or a planner --set would be ignored unseen.
+        if run is not None or set_:
+            flag = "--run" if run is not None else "--set"
+            raise ConfigError(f"{flag} applies to --policy run, not to --policy expert")
         recipe: PolicyRecipe = ExpertPolicy()
     elif policy == "run":
         if run is None:
@@ -105,7 +110,7 @@ def evaluate(
         n_envs=n_envs,
         workers=workers,
         episode_timeout=episode_timeout,
-        env_kwargs=env_kwargs_of(env_kwargs),
+        env_kwargs=kwargs,
         progress=not quiet,
         ray_address=ray_address,
         retry_failed=retry_failed,
@@ -166,7 +171,7 @@ def diagnose(
         run,
         load_data(data, keys, action_low, action_high),
         env_id=env,
-        env_kwargs=env_kwargs_of(env_kwargs) or None,
+        env_kwargs=env_kwargs_of(env_kwargs, env) or None,
         episodes=episodes,
         seed=seed,
         windows=windows,

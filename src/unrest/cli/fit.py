@@ -30,7 +30,7 @@ from unrest.config import (
     FitConfig,
     parse_assignment,
     resolve_fit_config,
-    trained_sections,
+    steps_keys,
 )
 
 
@@ -47,14 +47,14 @@ def _resolve(
     from unrest.methods import config_class
 
     cls = config_class(method)  # refuses a method nobody registered, before any data is read
-    trained = trained_sections(cls)
+    steps_at = steps_keys(cls)
     # A flag's value lands after every --set: a --set of the same key to another value would
     # be dropped without a word, so it is refused, naming the flag.
     flags: dict[tuple[str, ...], tuple[str, Any]] = {
         ("method",): ("--method", method),
         ("seed",): ("--seed", seed),
         ("device",): ("--device", device),
-        **{(m, "train", "steps"): ("--steps", steps) for m in trained},
+        **{path: ("--steps", steps) for path in steps_at},
     }
     for text in assignments or []:
         parsed = parse_assignment(text)
@@ -64,7 +64,7 @@ def _resolve(
                 node = node.get(part) if isinstance(node, dict) else None
             if value is not None and node is not None and node != value:
                 raise ConfigError(f"--set {text}: {'.'.join(path)} is set by {flag}; use {flag}")
-    per_model = [f"{m}.train.steps={steps}" for m in trained]
+    per_model = [f"{'.'.join(path)}={steps}" for path in steps_at]
     return resolve_fit_config(
         preset,
         config,
@@ -93,6 +93,8 @@ def _fit_stages(
     from unrest.methods import method_entry
     from unrest.pipeline.fit import open_run, run_stage
 
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: is a file; a run directory goes there")
     cfg = _resolve(method, preset, config, assignments, seed, device, steps)
     dataset = load_data(data, *data_options)
     with open_run(cfg, dataset, out, progress=not quiet, stages=stages) as ctx:

@@ -131,14 +131,36 @@ EnvKwargsOpt = Annotated[
 ]
 
 
-def env_kwargs_of(text: str) -> dict[str, Any]:
+def env_kwargs_of(text: str, env_id: str | None) -> dict[str, Any]:
+    """--env-kwargs as a dict, its keys and (the town's) values checked against ``env_id``'s
+    constructor (None: the env is not known yet)."""
+    from unrest.envs import check_env_kwargs
+
     try:
         value = json.loads(text)
     except json.JSONDecodeError as e:
         raise ConfigError(f"--env-kwargs is not valid JSON: {e}") from e
     if not isinstance(value, dict):
         raise ConfigError("--env-kwargs must be a JSON object")
+    if env_id is not None:
+        try:
+            check_env_kwargs(env_id, value)
+        except ValueError as e:
+            raise ConfigError(f"--env-kwargs {text}: {e}") from None
     return value
+
+
+def seeds_of(text: str) -> list[int]:
+    """--seeds: comma-separated integers, at least one."""
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise ConfigError(
+            f"--seeds {text!r}: expected comma-separated integers, e.g. 0,1,2"
+        ) from None
+    if not seeds:
+        raise ConfigError("--seeds: give at least one seed")
+    return seeds
 
 
 StepsOpt = Annotated[
@@ -146,7 +168,8 @@ StepsOpt = Annotated[
     typer.Option(
         "--steps",
         min=1,
-        help="optimiser steps of every model, overriding the paper's epoch rule "
+        help="optimiser steps of every model (the test-time predictor's classifier network "
+        "included: predictor.network_steps), overriding the paper's epoch rule "
         "n_epochs = int(1e6 / len(dataset) * n_ref)",
     ),
 ]

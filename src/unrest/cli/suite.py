@@ -9,7 +9,14 @@ from typing import Annotated
 import typer
 
 from unrest.cli.app import app, guard
-from unrest.cli.options import EnvKwargsOpt, QuietOpt, RayOpt, RetryFailedOpt, env_kwargs_of
+from unrest.cli.options import (
+    EnvKwargsOpt,
+    QuietOpt,
+    RayOpt,
+    RetryFailedOpt,
+    env_kwargs_of,
+    seeds_of,
+)
 from unrest.config import ConfigError
 
 
@@ -46,9 +53,7 @@ def demo(
     several seeds, print a table and save a plot of u_t along one episode."""
     from unrest.pipeline.demo import run_demo
 
-    seed_list = [int(s) for s in seeds.split(",") if s.strip()]
-    if not seed_list:
-        raise ConfigError("--seeds: give at least one seed")
+    seed_list = seeds_of(seeds)
     table = run_demo(
         out,
         task=task,
@@ -143,9 +148,7 @@ def benchmark(
     resumed with others."""
     from unrest.pipeline.benchmark import Scale, run_benchmark
 
-    seed_list = [int(s) for s in seeds.split(",") if s.strip()]
-    if not seed_list:
-        raise ConfigError("--seeds: give at least one seed")
+    seed_list = seeds_of(seeds)
     scale = Scale(
         preset, steps, collect_episodes, eval_episodes, tuple(set_ or ()), side_eval_episodes
     )
@@ -207,11 +210,17 @@ def report(
 
     if not directory.is_dir():
         raise ConfigError(f"{directory} is not a directory")
+    if not (directory / "run.json").is_file() and not (directory / "runs").is_dir():
+        # A typo'd path would otherwise get an empty report and exit 0.
+        raise ConfigError(
+            f"{directory} is neither a fitted run (no run.json) nor a results directory of "
+            "`unrest benchmark` (no runs/ under it)"
+        )
     paths = build_report(
         directory,
         dataset=load_dataset(data) if data is not None else None,
-        env_kwargs=env_kwargs_of(env_kwargs) or None,
-        episode_seeds=tuple(int(s) for s in seeds.split(",") if s.strip()),
+        env_kwargs=env_kwargs_of(env_kwargs, env) or None,
+        episode_seeds=tuple(seeds_of(seeds)),
         rollouts=rollouts,
         device=device,
         env_id=env,

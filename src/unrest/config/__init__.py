@@ -104,6 +104,15 @@ def trained_sections(config_cls: type[FitConfig] = FitConfig) -> tuple[str, ...]
     )
 
 
+def steps_keys(config_cls: type[FitConfig] = FitConfig) -> tuple[tuple[str, ...], ...]:
+    """The keys ``fit --steps`` sets, "every model": each trained model's ``train.steps`` and,
+    where ``config_cls`` has the test-time predictor, its classifier's ``network_steps``."""
+    keys: list[tuple[str, ...]] = [(m, "train", "steps") for m in trained_sections(config_cls)]
+    if any(f.name == "predictor" for f in fields(config_cls)):
+        keys.append(("predictor", "network_steps"))
+    return tuple(keys)
+
+
 TRAINED_MODELS = trained_sections()
 """The FitConfig sections holding a trained model's ``train: TrainConfig``."""
 
@@ -237,6 +246,7 @@ __all__ = [
     "option",
     "parse_assignment",
     "resolve_fit_config",
+    "steps_keys",
     "to_dict",
     "trained_sections",
     "validate",

@@ -103,8 +103,28 @@ def _check_range(value: Any, meta: Mapping[str, Any], key: str) -> None:
         raise ConfigError(f"{key}: {value} is above its maximum {meta['le']}")
 
 
-def merge(config: T, overrides: Mapping[str, Any], prefix: str = "") -> T:
-    """A copy of ``config`` with nested ``overrides`` applied and validated."""
+# Counts of optimiser steps and seeds may pass any sanity cap on sizes: a long training run
+# or a seed up to 2^32 is not an edited document.
+_UNCAPPED = ("steps", "every", "seed")
+
+
+def _check_cap(value: Any, key: str, max_int: int | None) -> None:
+    """Refuse an integer, or a list's entry or length, beyond ``max_int`` (None: no cap)."""
+    if max_int is None:
+        return
+    for item in value if isinstance(value, tuple) else (value,):
+        if isinstance(item, int) and abs(item) > max_int:
+            raise ConfigError(f"{key}: {item} is beyond the sanity cap {max_int:,}")
+    if isinstance(value, tuple) and len(value) > max_int:
+        raise ConfigError(f"{key}: {len(value):,} entries, beyond the cap {max_int:,}")
+
+
+def merge(
+    config: T, overrides: Mapping[str, Any], prefix: str = "", max_int: int | None = None
+) -> T:
+    """A copy of ``config`` with nested ``overrides`` applied and validated; with ``max_int``,
+    every size (an integer field without a range of its own, not a step count or a seed) at
+    most that, as ``build`` caps a document's."""
     assert is_dataclass(config)
     hints = _type_hints(type(config))
     known = {f.name: f for f in fields(config)}
@@ -119,10 +139,12 @@ def merge(config: T, overrides: Mapping[str, Any], prefix: str = "") -> T:
         if is_dataclass(current):
             if not isinstance(value, Mapping):
                 raise ConfigError(f"{key}: expected a table of settings, got {value!r}")
-            changes[name] = merge(current, value, prefix=f"{key}.")
+            changes[name] = merge(current, value, f"{key}.", max_int)
         else:
             coerced = _coerce(value, hints[name], key)
             _check_range(coerced, known[name].metadata, key)
+            if known[name].metadata.get("le") is None and not name.endswith(_UNCAPPED):
+                _check_cap(coerced, key, max_int)
             changes[name] = coerced
     result = replace(config, **changes)  # type: ignore[type-var]
     validate(result, prefix)
@@ -228,10 +250,7 @@ def build(cls: type[T], data: Any, where: str, max_int: int | None = None) -> T:
         for item in coerced if isinstance(coerced, tuple) else (coerced,):
             if isinstance(item, float) and not math.isfinite(item):
                 raise ConfigError(f"{key}: {item} is not a finite number")
-            if max_int is not None and isinstance(item, int) and abs(item) > max_int:
-                raise ConfigError(f"{key}: {item} is beyond the sanity cap {max_int:,}")
-        if max_int is not None and isinstance(coerced, tuple) and len(coerced) > max_int:
-            raise ConfigError(f"{key}: {len(coerced):,} entries, beyond the cap {max_int:,}")
+        _check_cap(coerced, key, max_int)
         _check_range(coerced, known[name].metadata, key)
         values[name] = coerced
     try:
@@ -242,9 +261,10 @@ def build(cls: type[T], data: Any, where: str, max_int: int | None = None) -> T:
     return result
 
 
-def from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
-    """Rebuild a config from its ``to_dict`` form (validated like any override)."""
-    return merge(cls(), data)
+def from_dict(cls: type[T], data: Mapping[str, Any], max_int: int | None = None) -> T:
+    """Rebuild a config from its ``to_dict`` form (validated like any override, sizes capped
+    at ``max_int`` as ``merge`` does)."""
+    return merge(cls(), data, max_int=max_int)
 
 
 def field_help(cls: type) -> dict[str, str]:

@@ -84,8 +84,21 @@ def _renamed(path: Path, file_keys: list[str], keys: Mapping[str, str]) -> dict[
     return {key: name for key, name in names.items() if _wanted(name)}
 
 
+# The first bytes of the files a .npz might really be: numpy, finding neither a zip nor an
+# .npy header, takes any other file for a pickle and names only that.
+_ZIP_MAGIC = b"PK"
+_NPY_MAGIC = b"\x93NUMPY"
+_HDF5_MAGIC = b"\x89HDF\r\n\x1a\n"
+
+
 def read_npz(path: Path, keys: Mapping[str, str] | None = None) -> Read:
     def read() -> Read:
+        with path.open("rb") as f:
+            head = f.read(len(_HDF5_MAGIC))
+        if head.startswith(_HDF5_MAGIC):
+            raise DataError(f"{path}: an HDF5 file named .npz; rename it .h5 or .hdf5")
+        if not head.startswith((_ZIP_MAGIC, _NPY_MAGIC)):
+            raise DataError(f"{path}: not an .npz archive (no zip header: first bytes {head!r})")
         loaded = np.load(path, allow_pickle=False)
         if not isinstance(loaded, np.lib.npyio.NpzFile):
             raise DataError(f"{path}: not an .npz archive (a single .npy array?)")

@@ -69,6 +69,8 @@ class ActionSpec:
 
     def __post_init__(self) -> None:
         if self.kind == "box":
+            if self.dim < 1:  # no action to learn, and a model's input layer of width 0
+                raise DataError(f"action spec: a Box action needs dim >= 1, got {self.dim}")
             if len(self.low) != self.dim or len(self.high) != self.dim:
                 raise DataError(f"action spec: low/high need {self.dim} bounds each")
             if not all(math.isfinite(v) for v in (*self.low, *self.high)):
@@ -139,14 +141,15 @@ def action_spec_from_space(space: gym.Space[Any]) -> ActionSpec:
     raise DataError(f"action space {space}: only Box and Discrete action spaces are supported")
 
 
-def space_from_action_spec(spec: ActionSpec) -> gym.Space[Any]:
-    """The gymnasium space of ``spec``; Box bounds stay float64 so they round-trip exactly."""
+def space_from_action_spec(
+    spec: ActionSpec, dtype: type[np.floating[Any]] = np.float64
+) -> gym.Space[Any]:
+    """The gymnasium space of ``spec``; Box bounds float64 by default so they round-trip
+    exactly, ``dtype`` float32 for a dataset's space, whose actions are float32."""
     if spec.is_discrete:
         return gym.spaces.Discrete(spec.n)
     return gym.spaces.Box(
-        low=np.asarray(spec.low, dtype=np.float64),
-        high=np.asarray(spec.high, dtype=np.float64),
-        dtype=np.float64,
+        low=np.asarray(spec.low, dtype=dtype), high=np.asarray(spec.high, dtype=dtype), dtype=dtype
     )
 
 
@@ -242,6 +245,11 @@ class EpisodeDataset:
     def __post_init__(self) -> None:
         if not self.episodes:
             raise DataError(f"{self.name}: the dataset holds no episode")
+        if self.obs_dim < 1:  # nothing to condition on, and a model input of width 0
+            raise DataError(
+                f"{self.name}: observations: need at least one feature per step, got obs_dim "
+                f"{self.obs_dim}"
+            )
 
     def __len__(self) -> int:
         """Number of transitions (the ``len(dataset)`` of the paper's epoch rule)."""

@@ -21,6 +21,9 @@ These checks, shared by every format, are in :mod:`unrest.data.validation`.
 from __future__ import annotations
 
 import os
+import resource
+import shutil
+import stat
 from collections.abc import Callable, Mapping
 from dataclasses import replace
 from pathlib import Path
@@ -104,6 +107,8 @@ def _load(
                 "dataset directory"
             )
         return load_d4rl(arrays, str(p), action_spec, name or p.stem)
+    if os.path.lexists(p):  # there, but neither a file nor a directory
+        raise DataError(f"{p}: {_what_is(p)}, not a dataset file or directory")
     by_id = local_minari_data_dir(str(path))
     if by_id is not None:
         return load_minari(by_id, action_spec, name)
@@ -111,6 +116,21 @@ def _load(
         f"{path}: no such file or directory, and no local Minari dataset with that id under "
         f"{minari_root()}"
     )
+
+
+def _what_is(path: Path) -> str:
+    """What a path that exists but is no file or directory is, for the error naming it."""
+    try:
+        mode = path.stat().st_mode
+    except OSError as e:  # a link whose target is missing, or a loop of links
+        return f"a symbolic link that cannot be followed ({e.strerror})"
+    if stat.S_ISFIFO(mode):
+        return "a named pipe (FIFO)"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "a special file"
 
 
 def save_dataset(
@@ -138,13 +158,15 @@ def save_dataset(
     existing directory is refused.
     """
     target = Path(path)
-    fmt = format or _format_from_path(target)
+    fmt = format or format_from_path(target)
     if fmt not in (*_WRITERS, "minari"):
         raise DataError(f"{target}: unknown format {fmt!r}; expected npz, hdf5 or minari")
     if fmt != "minari" and target.is_dir():
         raise DataError(f"{target}: is a directory; cannot write a .{fmt} file there")
     validate_dataset(dataset)
     target.parent.mkdir(parents=True, exist_ok=True)
+    if fmt != "npz":
+        _check_room(dataset, target)
     if fmt == "minari":
         save_minari(dataset, target, env_spec, observation_space)
     else:
@@ -152,12 +174,44 @@ def save_dataset(
     return target
 
 
-def _format_from_path(path: Path) -> Format:
+def _check_room(dataset: EpisodeDataset, target: Path) -> None:
+    """Refuse an HDF5 write (D4RL .hdf5, Minari) that would not fit the disk or the process's
+    file-size limit: HDF5 crashes the process (a segmentation fault, no error) when it closes
+    a file whose write failed, so the room is checked first. The estimate is generous: twice
+    the arrays, plus HDF5's metadata per episode (Minari: about 18 KiB each)."""
+    arrays = (
+        a
+        for ep in dataset.episodes
+        for a in (ep.observations, ep.actions, ep.rewards, *ep.infos.values())
+    )
+    need = 2 * sum(a.nbytes for a in arrays) + (32 * dataset.n_episodes + 64) * 1024
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and need > limit:
+        raise DataError(
+            f"{target}: writing it takes up to {need:,} bytes, past this process's file-size "
+            f"limit of {limit:,} (ulimit -f); raise the limit or write a .npz"
+        )
+    free = shutil.disk_usage(target.parent).free
+    if need > free:
+        raise DataError(
+            f"{target}: writing it takes up to {need:,} bytes, and its disk has {free:,} free"
+        )
+
+
+def format_from_path(path: Path) -> Format:
+    """The format ``save_dataset`` writes to ``path``, or DataError for a suffix of another
+    file format (``x.csv``): a Minari directory named like a file is not what was asked for.
+    A suffix that starts with a digit is part of a version (``expert-v1.2``), not a format."""
     suffix = path.suffix.lower()
     if suffix == ".npz":
         return "npz"
     if suffix in (".hdf5", ".h5"):
         return "hdf5"
+    if suffix[1:2].isalpha():
+        raise DataError(
+            f"{path}: unknown dataset format {suffix!r}; write a .npz or .hdf5/.h5 file, or a "
+            "Minari dataset directory (a path without a suffix)"
+        )
     return "minari"
 
 

@@ -345,7 +345,9 @@ def _write_minari(
         # Absolute: Minari joins a relative data path onto itself (data/x/data/data/x/...).
         (tmp / _MINARI_DATA).absolute(),
         observation_space=observation_space,
-        action_space=space_from_action_spec(dataset.action_spec),
+        # float32, as the envs' spaces and the actions stored (Box bounds rounded to float32
+        # still hold every float32 action that lay within them).
+        action_space=space_from_action_spec(dataset.action_spec, np.float32),
         env_spec=env_spec,
         data_format="hdf5",
     )

@@ -12,6 +12,8 @@ docs/method.md §6). Ours hold tensors and JSON only, and a pickle where weights
 
 from __future__ import annotations
 
+import os
+import re
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
@@ -43,7 +45,15 @@ __all__ = [
 
 def save_tensors(path: Path, tensors: Mapping[str, torch.Tensor]) -> None:
     with atomic_path(path) as tmp:
-        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp))
+        try:
+            save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp))
+        except SafetensorError as e:
+            # A failed write (a full disk, the file-size limit) comes back as text only: its
+            # errno made an OSError again, for the one-line error the CLI prints for those.
+            code = re.search(r"os error (\d+)", str(e))
+            if code is None:
+                raise
+            raise OSError(int(code.group(1)), os.strerror(int(code.group(1)))) from e
 
 
 def _check_safetensors(path: Path) -> None:

@@ -113,6 +113,9 @@ class Checkpoints:
         """The step and directory ``latest.json`` names, once checked against that directory:
         a pointer edited (or torn) to another step would resume training past its end and
         finish the stage with weights that never reached it."""
+        # Saving prunes every other step_* folder: one that is a link would be pruned through.
+        for step_dir in self.root.glob("step_*"):
+            refuse_links(self.root, step_dir)
         pointer = self.root / "latest.json"
         if not pointer.is_file():
             return None

@@ -10,6 +10,7 @@ episode metrics each env reports in the ``info`` of its last step (see ``EPISODE
 from __future__ import annotations
 
 import importlib
+import inspect
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -51,6 +52,25 @@ def register_all() -> None:
 
 def env_ids() -> tuple[str, ...]:
     return tuple(_ENVS)
+
+
+def check_env_kwargs(env_id: str, kwargs: dict[str, Any]) -> None:
+    """ValueError naming a keyword argument an unrest env does not take or, for the town, a
+    town, weather or traffic that is none of its choices: checked before any work, since the
+    env itself is first built in a worker, after a dataset or results file is opened. Other
+    envs' arguments are gym.make's to check."""
+    if env_id not in _ENVS:
+        return
+    try:
+        bound = inspect.signature(_load(_ENVS[env_id][0])).bind(**kwargs)
+    except TypeError as e:
+        raise ValueError(f"{env_id}: {e}") from None
+    if env_id == "unrest/Town-v0":
+        from unrest.envs.town.config import town_choices
+
+        bound.apply_defaults()
+        args = bound.arguments
+        town_choices(args["town"], args["weather"], args["traffic"])
 
 
 def make_expert(env_id: str, env: gym.Env, seed: int | None = None) -> Policy:

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from unrest.config import FitConfig
-from unrest.data.episode import EpisodeDataset
+from unrest.data.episode import DataError, EpisodeDataset
 from unrest.data.windows import (
     PackedDataset,
     gather,
@@ -253,7 +253,15 @@ def diagnose(
 ) -> dict[str, Any]:
     run = Path(run)
     config, _ = checked_run(run)
-    data_doc, norm, _ = read_data_document(run)
+    data_doc, norm, spec = read_data_document(run)
+    # Held-out data may have other action bounds, never other shapes: the policy reads them.
+    theirs = (dataset.obs_dim, dataset.action_spec.kind, dataset.action_spec.model_dim)
+    if theirs != (data_doc["obs_dim"], spec.kind, spec.model_dim):
+        raise DataError(
+            f"{dataset.name}: observations of {dataset.obs_dim} features and {theirs[1]} actions "
+            f"of size {theirs[2]}, but {run} was fitted on {data_doc['obs_dim']} features and "
+            f"{spec.kind} actions of size {spec.model_dim}: pass data of the run's env"
+        )
     packed = pack(dataset, norm)
     policy = load_decision_model(run / "policy", "policy", torch.device("cpu"))
     # The run's own data: same size and the same normalisation statistics (names vary with

@@ -13,7 +13,7 @@ import unrest.envs
 from unrest.config import check_seeds
 from unrest.data.collect import collect_episodes
 from unrest.data.episode import EpisodeDataset, action_spec_from_space
-from unrest.data.io import save_dataset
+from unrest.data.io import format_from_path, save_dataset
 
 # Per-step info entries our envs report and datasets keep (see ``unrest.envs``).
 INFO_KEYS = ("revealed",)
@@ -78,6 +78,7 @@ def collect_dataset(
     """Collect ``n_episodes`` expert episodes into ``out`` (a Minari dataset records the env's
     spec, kwargs included, and its observation space)."""
     check_seeds(seed, n_episodes)
+    format_from_path(out)  # an output it cannot write: refused before the episodes are rolled
     spec, space, _ = env_spaces(env_id, env_kwargs or {})  # an env that cannot be built: now
     dataset = expert_dataset(env_id, n_episodes, seed, workers, progress, env_kwargs)
     return save_dataset(dataset, out, env_spec=spec, observation_space=space)

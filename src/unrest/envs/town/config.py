@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 NETS_DIR = Path(__file__).resolve().parent / "nets"
 
@@ -146,6 +147,26 @@ TRAFFIC_MODES: dict[str, TrafficConfig] = {
     ),
     "mild": TrafficConfig(),
 }
+
+
+def town_choices(town: Any, weather: Any, traffic: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The towns and weathers ``TownEnv(town=..., weather=..., traffic=...)`` draws from
+    ("train" / "test": the paper's sets), or ValueError naming a value that is none of them.
+    The env checks its arguments with it, and the CLI before a dataset or results file is
+    opened, so that a typo in --env-kwargs is one line rather than a failed worker."""
+    sets = {
+        "town": ({"train": TRAIN_TOWNS, "test": TEST_TOWNS}, TOWNS, town),
+        "weather": ({"train": TRAIN_WEATHERS, "test": TEST_WEATHERS}, tuple(WEATHERS), weather),
+        "traffic": ({}, tuple(TRAFFIC_MODES), traffic),
+    }
+    chosen: list[tuple[str, ...]] = []
+    for name, (named, allowed, value) in sets.items():
+        values = named.get(value, (value,)) if isinstance(value, str) else (value,)
+        for v in values:
+            if v not in allowed:
+                raise ValueError(f"unknown {name} {v!r}; {name}s: {', '.join(allowed)}")
+        chosen.append(values)
+    return chosen[0], chosen[1]
 
 
 @dataclass(frozen=True)

@@ -52,17 +52,13 @@ import numpy as np
 from unrest.envs.town.config import (
     DT,
     OBS_DIM,
-    TEST_TOWNS,
-    TEST_WEATHERS,
-    TOWNS,
     TRAFFIC_MODES,
-    TRAIN_TOWNS,
-    TRAIN_WEATHERS,
     WEATHERS,
     EgoConfig,
     RouteConfig,
     TaskConfig,
     Weather,
+    town_choices,
 )
 from unrest.envs.town.dynamics import Bicycle
 from unrest.envs.town.hazards import blame
@@ -125,16 +121,7 @@ class TownEnv(gym.Env[np.ndarray, np.ndarray]):
         task: TaskConfig | None = None,
         traffic: str = "stochastic",
     ) -> None:
-        if traffic not in TRAFFIC_MODES:
-            raise ValueError(f"unknown traffic {traffic!r}; choices: {', '.join(TRAFFIC_MODES)}")
-        towns = {"train": TRAIN_TOWNS, "test": TEST_TOWNS}.get(town, (town,))
-        weathers = {"train": TRAIN_WEATHERS, "test": TEST_WEATHERS}.get(weather, (weather,))
-        for t in towns:
-            if t not in TOWNS:
-                raise ValueError(f"unknown town {t!r}; towns: {', '.join(TOWNS)}")
-        for w in weathers:
-            if w not in WEATHERS:
-                raise ValueError(f"unknown weather {w!r}; weathers: {', '.join(WEATHERS)}")
+        towns, weathers = town_choices(town, weather, traffic)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', not {render_mode!r}")
         self.towns, self.weathers = towns, weathers
