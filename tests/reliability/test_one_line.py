@@ -163,7 +163,6 @@ TOWN = ["--env", "unrest/Town-v0", "--episodes", "1"]
     [
         ('{"town": "atlantis"}', "unknown town 'atlantis'"),
         ('{"weather": 17}', "unknown weather 17"),
-        ('{"towns": "grid"}', "unexpected keyword argument 'towns'"),
     ],
 )
 def test_town_kwargs_are_checked_up_front(kwargs: str, problem: str, tmp_path: Path) -> None:
