@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 from pathlib import Path
+from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -215,6 +216,21 @@ def test_collect_past_the_file_size_limit(
     )
     assert str(out) in line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["previous.txt"]
+
+
+def test_collect_into_minari_on_a_full_disk(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """HDF5 crashes the process when a write fails, so a disk without room is refused first."""
+    import unrest.data.io
+
+    monkeypatch.setattr(unrest.data.io.shutil, "disk_usage", lambda _: SimpleNamespace(free=1000))
+    out = tmp_path / "toy"
+    line = refused_unchanged(
+        tmp_path, "collect", "--env", ENV, "--episodes", 2, "--out", out, "--quiet"
+    )
+    assert "its disk has 1,000 free" in line
+    assert not any(tmp_path.iterdir())
 
 
 def test_fit_past_the_file_size_limit(
