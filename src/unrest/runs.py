@@ -389,7 +389,7 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as f:
             return {k: f[k] for k in f.files}
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as e:
+    except (ValueError, EOFError, zipfile.BadZipFile) as e:
         raise RunDirError(
             f"{path}: not an npz of plain arrays, torn or edited ({type(e).__name__}: {e}); "
             "fit it again into a new --out"
