@@ -37,6 +37,7 @@ from unrest.envs.town.perception import (
     Perception,
     Scene,
 )
+from unrest.envs.town.snapshot import Snapshot
 from unrest.envs.town.world import (
     Lane,
     Route,
@@ -121,6 +122,7 @@ class Simulation:
         self._persons = 0
         self._traffic_on = True
         self._steps = 0  # since add_ego, for the top-up cadence
+        self._snapshot: tuple[str, Snapshot] | None = None  # the loaded town's, by _load
 
     @property
     def running(self) -> bool:
@@ -140,14 +142,16 @@ class Simulation:
             "--time-to-teleport", "60",  # resolves rare gridlocks of background traffic
             "--pedestrian.model", "striping",
             "--default.speeddev", "0",  # speed factors are drawn per driver type below
+            "--save-state.rng",  # the snapshot of the loaded town records its generators
         ]  # fmt: skip
 
-    def _write_types(self, path: str, weather: Weather) -> None:
-        """Per-episode driver types (hidden from the ego), one per vehicle slot: aggressiveness
-        a ~ U(0,1) drives the attributes, with independent jitter so types are not 1-D."""
+    def _driver_types(self, weather: Weather) -> list[str]:
+        """Per-episode driver types (hidden from the ego), one per vehicle slot, as vType
+        elements: aggressiveness a ~ U(0,1) drives the attributes, with independent jitter so
+        types are not 1-D."""
         tc, w, rng = self.traffic, weather, self.rng
         n = max(1, 2 * tc.vehicles)
-        lines = ["<additional>"]
+        lines = []
         self.driver_visibility, self.driver_aggressiveness = [], []
         for k in range(n):
             a = float(rng.uniform())
@@ -175,9 +179,7 @@ class Simulation:
             f'<vType id="ego_t" length="{c.length}" width="{c.width}" minGap="0.5" '
             f'decel="{c.max_decel * w.friction:.2f}" color="1,0,0"/>'
         )
-        lines.append("</additional>")
-        with open(path, "w") as f:
-            f.write("\n".join(lines))
+        return lines
 
     def start(
         self,
@@ -187,9 +189,10 @@ class Simulation:
         rng: np.random.Generator,
         hazard_rng: np.random.Generator | None = None,
     ) -> None:
-        """Open SUMO on ``town`` (or load it into the open simulation) with SUMO's ``seed``
-        and driver types drawn from ``rng``, which the traffic spawns draw from too; the
-        injected misbehaviour (``traffic.hazards``) draws from ``hazard_rng``."""
+        """Open SUMO on ``town`` (load it into the open simulation, or restart the loaded
+        one from its snapshot) with SUMO's ``seed`` and driver types drawn from ``rng``,
+        which the traffic spawns draw from too; the injected misbehaviour
+        (``traffic.hazards``) draws from ``hazard_rng``."""
         global _ACTIVE
         if _ACTIVE is not None and _ACTIVE is not self:
             # libsumo runs one simulation per process: the env that starts last takes it
@@ -200,17 +203,16 @@ class Simulation:
             other.taken_over = True
         self.taken_over = False
         self.map, self.rng = town, rng
-        os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
-        os.makedirs(self._tmpdir, exist_ok=True)  # close() removes it; a start may follow
-        types_file = os.path.join(self._tmpdir, "types.add.xml")
-        self._write_types(types_file, weather)
-        args = self._sumo_args(town.name, seed, types_file)
-        if self._running:
-            libsumo.load(args)
+        types = self._driver_types(weather)
+        if self._snapshot is not None and self._snapshot[0] == town.name:
+            # The town is loaded already: restart it from its snapshot (see snapshot.py).
+            if self._move_pending:  # see close()
+                self._move_pending = False
+                libsumo.simulation.step()
+            path = os.path.join(self._tmpdir, "episode.xml")
+            self._snapshot[1].restart(path, seed, types, EGO)
         else:
-            libsumo.start(["sumo", *args])
-            self._running = True
-            _ACTIVE = self
+            self._load(town.name, seed, types)
         self.vehicle_type, self._ignoring, self.vehicle_aggressiveness = {}, {}, {}
         self._spawned, self._persons = 0, 0
         h = self.traffic.hazards
@@ -219,8 +221,29 @@ class Simulation:
             assert hazard_rng is not None, "the stochastic town draws its hazards from a stream"
             self.hazards = Hazards(h, hazard_rng, weather.friction, TOP_UP_STEPS * DT)
 
+    def _load(self, town: str, seed: int, types: list[str]) -> None:
+        """(Re)load the network of ``town`` with SUMO's ``seed`` and the driver types
+        ``types``, and snapshot it for the next episodes in this town."""
+        global _ACTIVE
+        os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
+        os.makedirs(self._tmpdir, exist_ok=True)  # close() removes it; a start may follow
+        types_file = os.path.join(self._tmpdir, "types.add.xml")
+        with open(types_file, "w") as f:
+            f.write("\n".join(["<additional>", *types, "</additional>"]))
+        args = self._sumo_args(town, seed, types_file)
+        if self._running:
+            libsumo.load(args)
+        else:
+            libsumo.start(["sumo", *args])
+            self._running = True
+            _ACTIVE = self
+        base = os.path.join(self._tmpdir, "loaded.xml")
+        libsumo.simulation.saveState(base)
+        self._snapshot = (town, Snapshot(base))
+
     def close(self) -> None:
         global _ACTIVE
+        self._snapshot = None
         if self._running:
             self._running = False
             if _ACTIVE is self:
