@@ -173,7 +173,7 @@ def score_table(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000)
-    parser.add_argument("--repeat", type=int, default=1, help="report the best of N runs")
+    parser.add_argument("--repeat", type=int, default=3, help="report the best of N runs")
     parser.add_argument("--towns", default=",".join(TOWNS))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scores", action="store_true", help="expert driving scores instead")
