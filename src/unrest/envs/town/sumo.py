@@ -16,8 +16,6 @@ module returns is in the env's frame (``config``'s units).
 from __future__ import annotations
 
 import contextlib
-import functools
-import itertools
 import math
 import os
 import shutil
@@ -39,13 +37,13 @@ from unrest.envs.town.perception import (
 )
 from unrest.envs.town.snapshot import Snapshot
 from unrest.envs.town.world import (
-    Lane,
     Route,
     StopLine,
     TownMap,
-    load_map,
+    lane_point,
     net_path,
     random_edge_walk,
+    town_sidewalks,
     walk_near,
 )
 
@@ -64,15 +62,6 @@ _ACTIVE: Simulation | None = None
 def lerp(bounds: tuple[float, float], t: float) -> float:
     """The point ``t`` (clipped to [0, 1]) of the way from ``bounds[0]`` to ``bounds[1]``."""
     return bounds[0] + (bounds[1] - bounds[0]) * min(1.0, max(0.0, t))
-
-
-@functools.cache
-def _sidewalks(town: str) -> tuple[Lane, ...]:
-    """Sidewalk lanes of a town, in id order (where pedestrians start and end)."""
-    town_map = load_map(town)
-    return tuple(
-        town_map.lanes[k] for k in sorted(town_map.lanes) if town_map.lanes[k].kind == "sidewalk"
-    )
 
 
 def _vehicle(
@@ -402,18 +391,6 @@ class Simulation:
 
     # -------------------------------------------------------------------------- traffic
 
-    def _lane_point(self, lane_id: str, pos: float) -> tuple[float, float]:
-        assert self.map is not None
-        shape = self.map.lanes[lane_id].shape
-        left = pos
-        for a, b in itertools.pairwise(shape):
-            d = math.dist(a, b)
-            if left <= d or b == shape[-1]:
-                t = min(1.0, left / d) if d > 0 else 0.0
-                return (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))
-            left -= d
-        return shape[-1]
-
     def spawn_vehicle(self, far_from: tuple[float, float]) -> None:
         """A background vehicle of the next driver type on a random walk, starting at least
         ``spawn_clearance`` m from ``far_from`` (and about at most ``spawn_radius``, if set;
@@ -429,7 +406,10 @@ class Simulation:
             end = max(0.0, self.map.lanes[lane].length - 6.0)
             lo, hi = (0.0, end) if near is None else (min(near[0], end), min(near[1], end))
             pos = float(rng.uniform(lo, hi))
-            if math.dist(self._lane_point(lane, pos), far_from) >= self.traffic.spawn_clearance:
+            if (
+                math.dist(lane_point(self.map.lanes[lane], pos), far_from)
+                >= self.traffic.spawn_clearance
+            ):
                 break
         else:
             return  # no free spot this time; the count is topped up at the next arrival
@@ -479,7 +459,7 @@ class Simulation:
     def _spawn_pedestrian(self, far_from: tuple[float, float]) -> None:
         assert self.map is not None
         rng = self.rng
-        sidewalks = _sidewalks(self.map.name)
+        sidewalks = town_sidewalks(self.map.name)
         if len(sidewalks) < 2:
             return
         for _ in range(20):
@@ -487,7 +467,7 @@ class Simulation:
             sidewalk, b = sidewalks[int(i)], sidewalks[int(j)].edge
             a = sidewalk.edge
             pos = float(rng.uniform(0.0, sidewalk.length))
-            if a != b and math.dist(self._lane_point(sidewalk.id, pos), far_from) >= 15.0:
+            if a != b and math.dist(lane_point(sidewalk, pos), far_from) >= 15.0:
                 break
         else:
             return  # retried at the next pedestrian top-up

@@ -193,6 +193,28 @@ def load_map(town: str) -> TownMap:
     )
 
 
+def lane_point(lane: Lane, pos: float) -> Point:
+    """The point ``pos`` m along ``lane``'s shape (its end beyond its length)."""
+    shape = lane.shape
+    left = pos
+    for a, b in itertools.pairwise(shape):
+        d = math.dist(a, b)
+        if left <= d or b == shape[-1]:
+            t = min(1.0, left / d) if d > 0 else 0.0
+            return (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))
+        left -= d
+    return shape[-1]
+
+
+@functools.cache
+def town_sidewalks(town: str) -> tuple[Lane, ...]:
+    """Sidewalk lanes of a town, in id order (where pedestrians start and end)."""
+    town_map = load_map(town)
+    return tuple(
+        town_map.lanes[k] for k in sorted(town_map.lanes) if town_map.lanes[k].kind == "sidewalk"
+    )
+
+
 @dataclass(frozen=True)
 class StopLine:
     """Where the route enters a junction, and the rule that governs the ego's link there."""
