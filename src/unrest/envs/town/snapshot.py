@@ -6,10 +6,10 @@ the freshly loaded network (its traffic lights at t = 0) with the episode's driv
 the random-number state that ``--seed`` gives puts SUMO where a reload would: the same
 episode, draw for draw (``tests/envs/town/test_reload.py`` compares the two).
 
-The restarted episode begins at a later simulation time than the last one ended (and
-``sumo.Simulation`` restarts the lights' first phase then): a loadState keeps some per-edge
-times of the last episode (when lanes last changed lanes), which at the same times again
-would suppress the new episode's lane changes there. Nothing in the env reads SUMO's clock.
+The restarted episode begins at a later simulation time than the last one ended, and its
+lights restart their first phase then: a loadState keeps some per-edge times of the last
+episode (when lanes last changed lanes), which at the same times again would suppress the
+new episode's lane changes there. Nothing in the env reads SUMO's clock.
 """
 
 from __future__ import annotations

@@ -182,7 +182,6 @@ class Simulation:
         one from its snapshot) with SUMO's ``seed`` and driver types drawn from ``rng``,
         which the traffic spawns draw from too; the injected misbehaviour
         (``traffic.hazards``) draws from ``hazard_rng``."""
-        global _ACTIVE
         if _ACTIVE is not None and _ACTIVE is not self:
             # libsumo runs one simulation per process: the env that starts last takes it
             # over, and the other is closed until its next reset (gymnasium's check_env
