@@ -16,8 +16,6 @@ module returns is in the env's frame (``config``'s units).
 from __future__ import annotations
 
 import contextlib
-import functools
-import itertools
 import math
 import os
 import shutil
@@ -37,14 +35,15 @@ from unrest.envs.town.perception import (
     Perception,
     Scene,
 )
+from unrest.envs.town.snapshot import Snapshot
 from unrest.envs.town.world import (
-    Lane,
     Route,
     StopLine,
     TownMap,
-    load_map,
+    lane_point,
     net_path,
     random_edge_walk,
+    town_sidewalks,
     walk_near,
 )
 
@@ -63,15 +62,6 @@ _ACTIVE: Simulation | None = None
 def lerp(bounds: tuple[float, float], t: float) -> float:
     """The point ``t`` (clipped to [0, 1]) of the way from ``bounds[0]`` to ``bounds[1]``."""
     return bounds[0] + (bounds[1] - bounds[0]) * min(1.0, max(0.0, t))
-
-
-@functools.cache
-def _sidewalks(town: str) -> tuple[Lane, ...]:
-    """Sidewalk lanes of a town, in id order (where pedestrians start and end)."""
-    town_map = load_map(town)
-    return tuple(
-        town_map.lanes[k] for k in sorted(town_map.lanes) if town_map.lanes[k].kind == "sidewalk"
-    )
 
 
 def _vehicle(
@@ -121,6 +111,7 @@ class Simulation:
         self._persons = 0
         self._traffic_on = True
         self._steps = 0  # since add_ego, for the top-up cadence
+        self._snapshot: tuple[str, Snapshot] | None = None  # the loaded town's, by _load
 
     @property
     def running(self) -> bool:
@@ -140,14 +131,16 @@ class Simulation:
             "--time-to-teleport", "60",  # resolves rare gridlocks of background traffic
             "--pedestrian.model", "striping",
             "--default.speeddev", "0",  # speed factors are drawn per driver type below
+            "--save-state.rng",  # the snapshot of the loaded town records its generators
         ]  # fmt: skip
 
-    def _write_types(self, path: str, weather: Weather) -> None:
-        """Per-episode driver types (hidden from the ego), one per vehicle slot: aggressiveness
-        a ~ U(0,1) drives the attributes, with independent jitter so types are not 1-D."""
+    def _driver_types(self, weather: Weather) -> list[str]:
+        """Per-episode driver types (hidden from the ego), one per vehicle slot, as vType
+        elements: aggressiveness a ~ U(0,1) drives the attributes, with independent jitter so
+        types are not 1-D."""
         tc, w, rng = self.traffic, weather, self.rng
         n = max(1, 2 * tc.vehicles)
-        lines = ["<additional>"]
+        lines = []
         self.driver_visibility, self.driver_aggressiveness = [], []
         for k in range(n):
             a = float(rng.uniform())
@@ -175,9 +168,7 @@ class Simulation:
             f'<vType id="ego_t" length="{c.length}" width="{c.width}" minGap="0.5" '
             f'decel="{c.max_decel * w.friction:.2f}" color="1,0,0"/>'
         )
-        lines.append("</additional>")
-        with open(path, "w") as f:
-            f.write("\n".join(lines))
+        return lines
 
     def start(
         self,
@@ -187,10 +178,10 @@ class Simulation:
         rng: np.random.Generator,
         hazard_rng: np.random.Generator | None = None,
     ) -> None:
-        """Open SUMO on ``town`` (or load it into the open simulation) with SUMO's ``seed``
-        and driver types drawn from ``rng``, which the traffic spawns draw from too; the
-        injected misbehaviour (``traffic.hazards``) draws from ``hazard_rng``."""
-        global _ACTIVE
+        """Open SUMO on ``town`` (load it into the open simulation, or restart the loaded
+        one from its snapshot) with SUMO's ``seed`` and driver types drawn from ``rng``,
+        which the traffic spawns draw from too; the injected misbehaviour
+        (``traffic.hazards``) draws from ``hazard_rng``."""
         if _ACTIVE is not None and _ACTIVE is not self:
             # libsumo runs one simulation per process: the env that starts last takes it
             # over, and the other is closed until its next reset (gymnasium's check_env
@@ -200,17 +191,16 @@ class Simulation:
             other.taken_over = True
         self.taken_over = False
         self.map, self.rng = town, rng
-        os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
-        os.makedirs(self._tmpdir, exist_ok=True)  # close() removes it; a start may follow
-        types_file = os.path.join(self._tmpdir, "types.add.xml")
-        self._write_types(types_file, weather)
-        args = self._sumo_args(town.name, seed, types_file)
-        if self._running:
-            libsumo.load(args)
+        types = self._driver_types(weather)
+        if self._snapshot is not None and self._snapshot[0] == town.name:
+            # The town is loaded already: restart it from its snapshot (see snapshot.py).
+            if self._move_pending:  # see close()
+                self._move_pending = False
+                libsumo.simulation.step()
+            path = os.path.join(self._tmpdir, "episode.xml")
+            self._snapshot[1].restart(path, seed, types, EGO)
         else:
-            libsumo.start(["sumo", *args])
-            self._running = True
-            _ACTIVE = self
+            self._load(town.name, seed, types)
         self.vehicle_type, self._ignoring, self.vehicle_aggressiveness = {}, {}, {}
         self._spawned, self._persons = 0, 0
         h = self.traffic.hazards
@@ -219,8 +209,29 @@ class Simulation:
             assert hazard_rng is not None, "the stochastic town draws its hazards from a stream"
             self.hazards = Hazards(h, hazard_rng, weather.friction, TOP_UP_STEPS * DT)
 
+    def _load(self, town: str, seed: int, types: list[str]) -> None:
+        """(Re)load the network of ``town`` with SUMO's ``seed`` and the driver types
+        ``types``, and snapshot it for the next episodes in this town."""
+        global _ACTIVE
+        os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
+        os.makedirs(self._tmpdir, exist_ok=True)  # close() removes it; a start may follow
+        types_file = os.path.join(self._tmpdir, "types.add.xml")
+        with open(types_file, "w") as f:
+            f.write("\n".join(["<additional>", *types, "</additional>"]))
+        args = self._sumo_args(town, seed, types_file)
+        if self._running:
+            libsumo.load(args)
+        else:
+            libsumo.start(["sumo", *args])
+            self._running = True
+            _ACTIVE = self
+        base = os.path.join(self._tmpdir, "loaded.xml")
+        libsumo.simulation.saveState(base)
+        self._snapshot = (town, Snapshot(base))
+
     def close(self) -> None:
         global _ACTIVE
+        self._snapshot = None
         if self._running:
             self._running = False
             if _ACTIVE is self:
@@ -379,18 +390,6 @@ class Simulation:
 
     # -------------------------------------------------------------------------- traffic
 
-    def _lane_point(self, lane_id: str, pos: float) -> tuple[float, float]:
-        assert self.map is not None
-        shape = self.map.lanes[lane_id].shape
-        left = pos
-        for a, b in itertools.pairwise(shape):
-            d = math.dist(a, b)
-            if left <= d or b == shape[-1]:
-                t = min(1.0, left / d) if d > 0 else 0.0
-                return (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))
-            left -= d
-        return shape[-1]
-
     def spawn_vehicle(self, far_from: tuple[float, float]) -> None:
         """A background vehicle of the next driver type on a random walk, starting at least
         ``spawn_clearance`` m from ``far_from`` (and about at most ``spawn_radius``, if set;
@@ -406,7 +405,10 @@ class Simulation:
             end = max(0.0, self.map.lanes[lane].length - 6.0)
             lo, hi = (0.0, end) if near is None else (min(near[0], end), min(near[1], end))
             pos = float(rng.uniform(lo, hi))
-            if math.dist(self._lane_point(lane, pos), far_from) >= self.traffic.spawn_clearance:
+            if (
+                math.dist(lane_point(self.map.lanes[lane], pos), far_from)
+                >= self.traffic.spawn_clearance
+            ):
                 break
         else:
             return  # no free spot this time; the count is topped up at the next arrival
@@ -456,7 +458,7 @@ class Simulation:
     def _spawn_pedestrian(self, far_from: tuple[float, float]) -> None:
         assert self.map is not None
         rng = self.rng
-        sidewalks = _sidewalks(self.map.name)
+        sidewalks = town_sidewalks(self.map.name)
         if len(sidewalks) < 2:
             return
         for _ in range(20):
@@ -464,7 +466,7 @@ class Simulation:
             sidewalk, b = sidewalks[int(i)], sidewalks[int(j)].edge
             a = sidewalk.edge
             pos = float(rng.uniform(0.0, sidewalk.length))
-            if a != b and math.dist(self._lane_point(sidewalk.id, pos), far_from) >= 15.0:
+            if a != b and math.dist(lane_point(sidewalk, pos), far_from) >= 15.0:
                 break
         else:
             return  # retried at the next pedestrian top-up
