@@ -133,12 +133,16 @@ def check_run(
     neither finished nor about to run, a stage directory that is a symbolic link.
     ``stage_configs``: every stage of the method, in order, with its ``config.json``. A folder
     with files but no ``run.json`` is someone else's (a user's folder, a Minari dataset) unless
-    it holds only what a fit killed before ``run.json`` leaves: its lock, an atomic temporary."""
+    it holds only what a fit killed before ``run.json`` leaves (its lock, an atomic temporary)
+    or directories named after this method's stages (a benchmark copies a base run's stages
+    in before the fit; what they hold is checked below, links included)."""
     if run_dir.is_dir() and not (run_dir / "run.json").is_file():
         foreign = sorted(
             p.name
             for p in run_dir.iterdir()
-            if p.name != RUN_LOCK and not (p.name.startswith(".") and p.name.endswith(".tmp"))
+            if p.name != RUN_LOCK
+            and not (p.name.startswith(".") and p.name.endswith(".tmp"))
+            and p.name not in stage_configs
         )
         if foreign:
             raise RunDirError(

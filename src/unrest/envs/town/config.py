@@ -164,7 +164,7 @@ def town_choices(town: Any, weather: Any, traffic: Any) -> tuple[tuple[str, ...]
         values = named.get(value, (value,)) if isinstance(value, str) else (value,)
         for v in values:
             if v not in allowed:
-                raise ValueError(f"unknown {name} {v!r}; {name}s: {', '.join(allowed)}")
+                raise ValueError(f"unknown {name} {v!r}; choices: {', '.join(allowed)}")
         chosen.append(values)
     return chosen[0], chosen[1]
 
