@@ -117,7 +117,9 @@ def lockstep(
 
     A row whose episode ends starts the next one at once: ``on_start(i)`` first (an executor
     attributes a crash in the reset to episode ``i``), then its env and its policy row are
-    reset with seed ``seed + i``. ``on_step`` sees every step of every row, in row order.
+    reset with seed ``seed + i``. ``on_step`` sees every step of every row, in row order. An
+    env with ``step_async`` / ``step_wait`` (an env process) is sent its action before any row
+    is waited on.
     """
     n = len(envs)
     queue = list(episodes)
@@ -147,19 +149,28 @@ def lockstep(
         )  # [N, obs_dim]; a row that never started repeats another's observation
         actions = policy.act(batch, rewards)
         info = policy.info
-        for row in range(n):
-            if episode[row] < 0:
-                continue
+        live = [row for row in range(n) if episode[row] >= 0]
+        sent: dict[int, Any] = {}
+        for row in live:
             action = actions[row]
             if np.ndim(action) == 0:
                 action = action.item()  # a discrete action as a Python int
-            obs[row], reward, terminated, truncated, env_info = envs[row].step(action)
+            sent[row] = action
+            # An env in a process of its own is sent its action now and answers below, so
+            # that all the rows' env processes step at the same time.
+            step_async = getattr(envs[row], "step_async", None)
+            if step_async is not None:
+                step_async(action)
+        for row in live:
+            step_wait = getattr(envs[row], "step_wait", None)
+            result = step_wait() if step_wait is not None else envs[row].step(sent[row])
+            obs[row], reward, terminated, truncated, env_info = result
             on_step(
                 Step(
                     episode=episode[row],
                     t=t[row],
                     observation=batch[row],
-                    action=action,
+                    action=sent[row],
                     reward=float(reward),
                     terminated=bool(terminated),
                     truncated=bool(truncated),

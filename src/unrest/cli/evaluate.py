@@ -48,7 +48,11 @@ def evaluate(
     n_envs: Annotated[
         int,
         typer.Option(
-            "--n-envs", min=1, help="envs stepped in lockstep, with batched policy inference"
+            "--n-envs",
+            min=1,
+            help="envs stepped in lockstep, their observations stacked into one policy call "
+            "per step (per worker with --workers); an env that holds one simulation per "
+            "process (the town: one SUMO each) runs each in an env process of its own",
         ),
     ] = 8,
     workers: Annotated[
@@ -56,9 +60,9 @@ def evaluate(
         typer.Option(
             "--workers",
             min=0,
-            help="worker processes, each stepping --n-envs envs (0: all in "
-            "this process); a worker that crashes or hangs is restarted and its episodes retried "
-            "once, then recorded as failed",
+            help="worker processes, each stepping --n-envs envs with its own batched policy "
+            "(0: all in this process); a worker that crashes or hangs is restarted and its "
+            "episodes retried once, then recorded as failed",
         ),
     ] = 0,
     episode_timeout: Annotated[

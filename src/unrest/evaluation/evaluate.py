@@ -1,7 +1,9 @@
 """One evaluation path for every policy: fitted runs (UNREST, DT, BC, the baselines) and experts.
 
 Episodes run in N environments stepped in lockstep, with one batched policy call per step
-(``unrest.evaluation.jobs.rollout``). ``evaluate`` runs that loop in this process
+(``unrest.evaluation.jobs.rollout``); an env that holds fewer than N per process (the town,
+one SUMO each) runs each of the N in an env process of its own, stepped by the process that
+holds the policy (``unrest.evaluation.env_processes``). ``evaluate`` runs that loop in this process
 (``workers=0``), in worker processes (``unrest.evaluation.workers``), each worker stepping its
 own lockstep batch, or as Ray tasks (``unrest.evaluation.ray_executor``). Episode
 ``i`` always uses env seed ``seed + i``, whichever slot or worker runs it, so results do not
@@ -18,7 +20,7 @@ import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -107,6 +109,9 @@ class ExpertPolicy:
     """A picklable recipe for the env's expert (``--policy expert``), reseeded every episode
     from its env seed."""
 
+    # The expert reads the env itself (privileged state), so its envs stay in its process.
+    reads_envs: ClassVar[bool] = True
+
     def __call__(self, env_id: str, envs: Sequence[gym.Env], seed: int) -> BatchPolicy:
         return EpisodePolicies(
             envs, functools.partial(_expert, env_id), lambda s: s + EXPERT_SEED_OFFSET
@@ -179,7 +184,8 @@ def run_jobs(
     ``workers > 0`` shares the jobs among that many worker processes of ``n_envs`` envs each
     (``unrest.evaluation.workers``); ``ray_address`` ("local" starts a local instance) runs
     them as Ray tasks instead (``unrest.evaluation.ray_executor``). An env that holds one
-    simulation per process (the town) needs ``n_envs=1``.
+    simulation per process (the town) runs each of the ``n_envs`` in an env process, still
+    batched into one policy call per step (``Setting.build``).
     """
     if not jobs:
         return

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import math
-import pickle
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 import unrest.envs
+from unrest.evaluation.env_processes import start_env_processes
 from unrest.rollout import BatchPolicy, Step, lockstep
 
 
@@ -44,7 +44,8 @@ def freeze(kwargs: dict[str, Any]) -> tuple[tuple[str, Any], ...]:
 
 
 class PolicyRecipe(Protocol):
-    """Builds the batched policy for some envs; must pickle, to reach worker processes."""
+    """Builds the batched policy for some envs; must pickle, to reach worker processes. One
+    that reads the envs themselves (an expert) says so with ``reads_envs = True``."""
 
     def __call__(self, env_id: str, envs: Sequence[gym.Env], seed: int) -> BatchPolicy: ...
 
@@ -59,10 +60,23 @@ class Setting:
     seed: int
 
     def build(self, n_envs: int) -> tuple[list[gym.Env], BatchPolicy]:
-        """The envs (at most as many as one process can hold of this env) and the policy."""
-        n_envs = min(n_envs, unrest.envs.envs_per_process(self.env_id) or n_envs)
-        envs = make_envs(self.env_id, n_envs, dict(self.env_kwargs))
-        return envs, self.policy(self.env_id, envs, self.seed)
+        """``n_envs`` envs and their batched policy. An env that holds fewer per process (the
+        town) runs each in an env process of its own (``env_processes``), so that the policy
+        still sees all ``n_envs`` rows in one call; a policy that reads the envs themselves
+        (``reads_envs``: an expert) gets only as many as this process can hold."""
+        limit = unrest.envs.envs_per_process(self.env_id)
+        kwargs = dict(self.env_kwargs)
+        if limit is None or n_envs <= limit:
+            envs = make_envs(self.env_id, n_envs, kwargs)
+        elif getattr(self.policy, "reads_envs", False):
+            envs = make_envs(self.env_id, limit, kwargs)
+        else:
+            envs = start_env_processes(self.env_id, n_envs, kwargs)
+        try:
+            return envs, self.policy(self.env_id, envs, self.seed)
+        except BaseException:
+            close_envs(envs)  # env processes would otherwise outlive a policy that failed
+            raise
 
 
 @dataclass(frozen=True)
@@ -204,16 +218,6 @@ def close_envs(envs: Sequence[gym.Env]) -> None:
         # A broken env may not close cleanly; it is replaced either way.
         with contextlib.suppress(Exception):
             env.close()
-
-
-def picklable(error: Exception) -> Exception:
-    """``error`` itself when it survives pickling (a ConfigError, a CheckpointError: an
-    executor raises the very error ``workers=0`` would), else a RuntimeError naming it."""
-    try:
-        pickle.loads(pickle.dumps(error))
-    except Exception:
-        return RuntimeError(f"{type(error).__name__}: {error}")
-    return error
 
 
 def next_batch(pending: list[Job], n_envs: int, prefer: Setting | None = None) -> list[Job]:

@@ -17,7 +17,8 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from unrest.config import ConfigError
-from unrest.evaluation.jobs import Attempts, Job, close_envs, next_batch, picklable, run_group
+from unrest.evaluation.env_processes import picklable
+from unrest.evaluation.jobs import Attempts, Job, close_envs, next_batch, run_group
 
 
 def _run_batch(batch: list[Job], n_envs: int) -> tuple[Exception | None, list[dict[str, Any]]]:

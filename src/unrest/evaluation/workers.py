@@ -2,14 +2,17 @@
 
 Each worker keeps the envs and policy of its current ``Setting`` and runs lockstep batches of
 episodes of that setting (``run_group``), rebuilding only when it is handed another setting,
-so that one pool serves a whole benchmark. The parent:
+so that one pool serves a whole benchmark. A worker's ``n_envs`` envs share one batched policy
+call per step; an env that holds fewer per process (the town) runs each in an env process the
+worker starts and steps (``unrest.evaluation.env_processes``). The parent:
 
 * hands each idle worker a batch of up to ``n_envs`` jobs (``next_batch``), preferring its
   current setting;
 * restarts a worker whose process died (an exception it could not report, a segfault, a
   SUMO process killed under it) or that sent nothing for ``episode_timeout`` seconds;
 * charges one attempt to every episode that worker had in flight, or to the one episode whose
-  step raised; an episode is retried once and then recorded as failed with the reason;
+  step raised or whose env process died (the worker reports it, and restarts its envs); an
+  episode is retried once and then recorded as failed with the reason;
 * raises, in this process, the error of a worker that cannot build its env or policy (an
   unknown env, a bad planner override, corrupt weights): no episode of that setting could
   run, so the command fails at once as it does with ``workers=0``;
@@ -17,13 +20,16 @@ so that one pool serves a whole benchmark. The parent:
   to the workers afterwards.
 
 Workers start with the "spawn" method: libsumo holds one simulation per process, and forking
-a process that runs torch threads is unsafe.
+a process that runs torch threads is unsafe. Workers and env processes die with the process
+that started them (``env_processes.die_with_parent``): a ``kill -9`` of the command leaves no
+worker and no SUMO behind.
 """
 
 from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import os
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -33,20 +39,14 @@ from typing import Any
 
 import gymnasium as gym
 
-from unrest.evaluation.jobs import (
-    Attempts,
-    Job,
-    Setting,
-    close_envs,
-    next_batch,
-    picklable,
-    run_group,
-)
+from unrest.evaluation.env_processes import EnvProcessError, die_with_parent, picklable
+from unrest.evaluation.jobs import Attempts, Job, Setting, close_envs, next_batch, run_group
 from unrest.rollout import BatchPolicy
 from unrest.threads import apply_thread_policy
 
 
-def _worker_main(conn: Connection, n_envs: int) -> None:
+def _worker_main(conn: Connection, n_envs: int, parent: int) -> None:
+    die_with_parent(parent)
     # One worker per core: more intra-op threads would only oversubscribe the cores, which
     # slows small models by an order of magnitude (measured: 0.26 s vs 3.2 s per step).
     apply_thread_policy(requested=1)
@@ -83,8 +83,12 @@ def _worker_main(conn: Connection, n_envs: int) -> None:
                 on_start=started,
             )
         except Exception as e:  # reported to the parent, which decides on a retry
+            episode = current[0]
+            if isinstance(e, EnvProcessError) and e.seed is not None:
+                # The episode of the env process that failed, not the last one started.
+                episode = e.seed - batch[0].setting.seed
             conn.send(
-                ("error", (current[0], f"{type(e).__name__}: {e}", traceback.format_exc(limit=5)))
+                ("error", (episode, f"{type(e).__name__}: {e}", traceback.format_exc(limit=5)))
             )
             if built is not None:
                 close_envs(built[0])
@@ -119,7 +123,7 @@ def run_in_workers(
 
     def spawn() -> _Worker:
         parent, child = ctx.Pipe()
-        process = ctx.Process(target=_worker_main, args=(child, n_envs), daemon=True)
+        process = ctx.Process(target=_worker_main, args=(child, n_envs, os.getpid()), daemon=True)
         process.start()
         child.close()
         return _Worker(process=process, conn=parent)
