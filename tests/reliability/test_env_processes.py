@@ -15,7 +15,9 @@ from typing import Any
 import pytest
 
 import unrest.envs
+from tests.reliability.faulty_env import DIES_ONCE, RAISES_ALWAYS, ZeroPolicy
 from tests.reliability.linear_policy import LinearPolicy
+from unrest.evaluation.env_processes import EnvProcessError
 from unrest.evaluation.evaluate import evaluate, run_policy
 from unrest.evaluation.jobs import PolicyRecipe, Setting, freeze
 from unrest.evaluation.results import finished_episodes
@@ -136,3 +138,28 @@ def test_a_kill_9_of_the_command_leaves_no_worker_running(kind: str, tmp_path: P
     parent.wait()
     time.sleep(2.0)
     assert not [p for p in found if _alive(p)]
+
+
+FAULTY = "tests.reliability.faulty_env:unrest-test/Faulty-v0"
+
+
+@pytest.mark.parametrize(
+    ("seed", "message"),
+    [(RAISES_ALWAYS, "RuntimeError: scripted failure"), (DIES_ONCE, "env process died")],
+)
+def test_an_env_process_that_fails_names_the_episode_it_ran(
+    seed: int, message: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What a worker charges: the episode of the env process that raised or died (its env
+    seed), not the last episode started; the other env processes are closed with it."""
+    monkeypatch.setattr(unrest.envs, "envs_per_process", lambda env_id: 1)
+    setting = Setting(FAULTY, freeze({"marker_dir": str(tmp_path)}), ZeroPolicy(), 0)
+    envs, policy = setting.build(2)
+    try:
+        with pytest.raises(EnvProcessError, match=message) as raised:
+            lockstep(envs, policy, [seed, seed + 1], 0, lambda step: None)
+        assert raised.value.seed == seed
+    finally:
+        for env in envs:
+            env.close()
+    assert not any(env.process.poll() is None for env in envs)  # type: ignore[attr-defined]
