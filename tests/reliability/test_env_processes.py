@@ -163,3 +163,18 @@ def test_an_env_process_that_fails_names_the_episode_it_ran(
         for env in envs:
             env.close()
     assert not any(env.process.poll() is None for env in envs)  # type: ignore[attr-defined]
+
+
+def test_workers_with_env_processes_give_the_one_process_results(tmp_path: Path) -> None:
+    """The town at --workers 2 --n-envs 2 (4 SUMOs, in env processes of 2 workers) writes the
+    rows of --workers 0 --n-envs 1 (one SUMO in this process)."""
+
+    def run(workers: int, n_envs: int) -> dict[int, dict[str, Any]]:
+        out = tmp_path / f"w{workers}_n{n_envs}.jsonl"
+        evaluate(TOWN, LinearPolicy(), episodes=4, seed=0, out=out, workers=workers,
+                 n_envs=n_envs, env_kwargs=SHORT_TOWN, progress=False)  # fmt: skip
+        return dict(finished_episodes(out))
+
+    old = run(0, 1)
+    assert sorted(old) == [0, 1, 2, 3] and not any(r.get("failed") for r in old.values())
+    assert run(2, 2) == old

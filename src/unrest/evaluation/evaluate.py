@@ -7,10 +7,12 @@ holds the policy (``unrest.evaluation.env_processes``). ``evaluate`` runs that l
 (``workers=0``), in worker processes (``unrest.evaluation.workers``), each worker stepping its
 own lockstep batch, or as Ray tasks (``unrest.evaluation.ray_executor``). Episode
 ``i`` always uses env seed ``seed + i``, whichever slot or worker runs it, so results do not
-depend on N or on the number of workers. Each finished episode is appended to a JSONL file at
-once; re-running the same command skips the episodes already there, and the summary is
-rewritten atomically. The summary records what made the rows, and a resume under another
-setting is refused (``unrest.evaluation.results``).
+depend on N or on the number of workers, nor on whether the envs run in env processes (to
+the last bits of a network policy's batched matmuls, which differ between batch sizes: about
+1e-6 in an action, which the town's traffic can amplify). Each finished episode is appended
+to a JSONL file at once; re-running the same command skips the episodes already there, and
+the summary is rewritten atomically. The summary records what made the rows, and a resume
+under another setting is refused (``unrest.evaluation.results``).
 """
 
 from __future__ import annotations
