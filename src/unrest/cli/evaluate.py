@@ -53,8 +53,8 @@ def evaluate(
             help="envs stepped in lockstep, their observations stacked into one policy call "
             "per step (per worker with --workers); an env that holds one simulation per "
             "process (the town: one SUMO each) runs each in an env process of its own, "
-            "which pays for a costly policy (4.3x the episodes per CPU-minute of --n-envs 1 "
-            "for a paper-size UNREST) but not for a tiny one",
+            "which pays for a costly policy (1.1x to 1.5x the episodes per CPU-minute of "
+            "--n-envs 1 for a paper-size UNREST) but not for a tiny one (0.5x)",
         ),
     ] = 8,
     workers: Annotated[
