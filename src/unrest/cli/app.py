@@ -9,14 +9,50 @@ from __future__ import annotations
 
 import errno
 import functools
-from collections.abc import Callable
+import sys
+from collections.abc import Callable, Sequence
 from typing import Annotated, Any
 
 import typer
 
+# Typer vendors its own click: its refusals are these classes, not the click package's.
+from typer._click.exceptions import ClickException, NoArgsIsHelpError
+from typer.core import TyperGroup
+
 from unrest.config import ConfigError, FitConfig, field_help
 
+
+class _OneLineUsageErrors(TyperGroup):
+    """Click's own refusals (a missing option, a value out of range, an unknown command) as the
+    one ``error:`` line of every other user error, not a usage banner and a boxed message."""
+
+    def main(
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        windows_expand_args: bool = True,
+        **extra: Any,
+    ) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        try:
+            # Not standalone, click raises its errors here and returns (not exits) an exit code.
+            code = super().main(args, prog_name, complete_var, False, windows_expand_args, **extra)
+        except NoArgsIsHelpError as e:  # the help is already printed
+            sys.exit(e.exit_code)
+        except ClickException as e:
+            typer.echo(f"error: {e.format_message()}", err=True)
+            sys.exit(e.exit_code)
+        except typer.Abort:
+            typer.echo("Aborted!", err=True)
+            sys.exit(1)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
 app = typer.Typer(
+    cls=_OneLineUsageErrors,
     add_completion=False,
     no_args_is_help=True,
     help="UNREST: uncertainty-aware decision transformers for offline RL in stochastic "

@@ -89,10 +89,20 @@ def make(env_id: str, **kwargs: Any) -> gym.Env:
     An unknown id, or a keyword the env does not take (``--env-kwargs``: gymnasium's
     TypeError), is a KeyError (a user error, one line) naming the ids unrest ships or the key."""
     register_all()
+
+    def unknown(e: Exception) -> KeyError:
+        return KeyError(f"unknown env {env_id!r} ({e}); unrest's envs: {', '.join(_ENVS)}")
+
+    try:
+        # A malformed id (an empty one, say) is gymnasium's bare Error rather than
+        # UnregisteredEnv: parsed first, it is the same user error as an unknown id.
+        gym.envs.registration.parse_env_id(env_id)
+    except gym.error.Error as e:
+        raise unknown(e) from e
     try:
         return gym.make(env_id, **kwargs)
     except gym.error.UnregisteredEnv as e:
-        raise KeyError(f"unknown env {env_id!r} ({e}); unrest's envs: {', '.join(_ENVS)}") from e
+        raise unknown(e) from e
     except TypeError as e:  # gym.make names the env, the key and the kwargs
         raise KeyError(f"--env-kwargs {kwargs}: {env_id} does not take them: {e}") from e
 

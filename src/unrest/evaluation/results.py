@@ -225,6 +225,10 @@ def check_claim(out: Path, made_by: dict[str, Any]) -> None:
     that a refused command leaves not even a lock file."""
     if out.is_dir():
         raise ResultsError(f"{out}: is a directory; --out needs a JSONL file")
+    # A FIFO would block the first write, a device swallow or refuse it, and a dangling link
+    # create a file elsewhere: rows go only to a regular file, or a new one.
+    if (out.exists() and not out.is_file()) or (out.is_symlink() and not out.exists()):
+        raise ResultsError(f"{out}: is not a regular file (a FIFO, device or dangling link)")
     recorded = _ours(out)
     has_rows = out.is_file() and out.stat().st_size > 0
     if has_rows and recorded is None:

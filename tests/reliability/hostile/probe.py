@@ -1,6 +1,6 @@
 """Run the hostile corpus through the CLI in-process and classify each case.
 
-    python -m tests.reliability.hostile.probe    # prints a table per family, writes probe_results.json
+    python -m tests.reliability.hostile.probe   # a table per family; writes probe_results.json
 
 A case is *handled* when the CLI refuses it by the house rule (exit 2, one ``error:`` line, no
 traceback, its directory byte-for-byte as it was), *accepted* when it exits 0 changing only what
@@ -162,7 +162,8 @@ def run_all(cases: Iterable[Case], root: Path, base: Base | None = None) -> list
 
 def table(results: list[Result]) -> str:
     rows = [
-        f"{'family':<10} {'right':>6} {'cases':>6} {'handled':>8} {'accepted':>9} {'unhandled':>10} {'harm':>5}"
+        f"{'family':<10} {'right':>6} {'cases':>6} {'handled':>8} {'accepted':>9} "
+        f"{'unhandled':>10} {'harm':>5}"
     ]
     for family in dict.fromkeys(r.family for r in results):
         mine = [r for r in results if r.family == family]
