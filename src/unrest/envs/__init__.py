@@ -95,8 +95,9 @@ def make(env_id: str, **kwargs: Any) -> gym.Env:
 
     try:
         # A malformed id (an empty one, say) is gymnasium's bare Error rather than
-        # UnregisteredEnv: parsed first, it is the same user error as an unknown id.
-        gym.envs.registration.parse_env_id(env_id)
+        # UnregisteredEnv: parsed first, it is the same user error as an unknown id. As in
+        # gym.make, a "module:" before the id names a module to import, not part of the id.
+        gym.envs.registration.parse_env_id(env_id.rpartition(":")[2])
     except gym.error.Error as e:
         raise unknown(e) from e
     try:
