@@ -4,6 +4,7 @@ read its conditions, and do they lie where training put them)."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -91,6 +92,8 @@ def evaluate(
     from unrest.evaluation.evaluate import evaluate as run_evaluation
     from unrest.evaluation.jobs import PolicyRecipe
 
+    if not math.isfinite(episode_timeout):  # inf would wait on a hung worker for ever
+        raise ConfigError(f"--episode-timeout {episode_timeout}: expected a finite number")
     kwargs = env_kwargs_of(env_kwargs, env)  # before a run is loaded or a results file opened
     if policy == "expert":
         # The expert is the env's own: a --run or a planner --set would be ignored unseen.
