@@ -128,21 +128,7 @@ def arguments() -> list[Case]:
                 "argument",
                 f"fit {flag} {value}",
                 _with_data,
-                (
-                    "fit",
-                    "--data",
-                    "data.npz",
-                    "--out",
-                    "new",
-                    "--method",
-                    "dt",
-                    "--preset",
-                    "tiny",
-                    "--steps",
-                    "1",
-                    flag,
-                    value,
-                ),
+                (*NUMERIC["fit --steps"], "1", flag, value),
             )
         )
     cases.append(
