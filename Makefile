@@ -27,10 +27,10 @@ bench: setup
 	.venv/bin/python benchmarks/run_all.py
 
 # Move the lock on purpose: every pin to the newest release pyproject's ranges admit (or only
-# PACKAGES="numpy ruff"), then re-install. Commit requirements/ with a word on why.
+# PACKAGES="numpy ruff"), then re-install. Commit requirements*.txt with a word on why.
 lock: setup
 	.venv/bin/pip-compile --quiet --generate-hashes --all-extras --strip-extras \
 	  --unsafe-package torch --no-emit-find-links --no-emit-index-url \
 	  $(if $(PACKAGES),$(foreach p,$(PACKAGES),--upgrade-package $(p)),--upgrade) \
-	  -o requirements/lock.txt pyproject.toml requirements/torch.txt
+	  -o requirements.txt pyproject.toml requirements-torch.txt
 	@bash scripts/bootstrap.sh

@@ -1,8 +1,8 @@
-"""Check that pyproject.toml and the lock (requirements/) agree; exit 1 naming each drift.
+"""Check that pyproject.toml and the lock agree; exit 1 naming each drift.
 
 The lock agrees with pyproject when every requirement of the package (its dependencies and
-every extra) is pinned there at a version its range admits, torch in requirements/torch.txt
-and everything else in requirements/lock.txt, and every pin of lock.txt carries a hash. With
+every extra) is pinned there at a version its range admits, torch in requirements-torch.txt
+and everything else in requirements.txt, and every pin of requirements.txt carries a hash. With
 ``--installed``, the virtual environment running this script must also hold exactly the
 locked versions (the CPU or CUDA build of the pinned torch both count).
 
@@ -23,8 +23,8 @@ from packaging.utils import canonicalize_name
 from packaging.version import Version
 
 ROOT = Path(__file__).resolve().parents[1]
-LOCK = ROOT / "requirements" / "lock.txt"
-TORCH = ROOT / "requirements" / "torch.txt"
+LOCK = ROOT / "requirements.txt"
+TORCH = ROOT / "requirements-torch.txt"
 PIN = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]*)==([^\s\\;]+)")
 
 

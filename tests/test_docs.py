@@ -33,7 +33,7 @@ DIFF = {"diff"}
 SETUP_COMMANDS = {
     "make demo": "set-up, then minutes of SUMO driving; CI runs the set-up through make test",
     "make test": "CI's own command (.ci/run), which runs this test",
-    "make lock": "re-resolves the lock in requirements/ against the package index",
+    "make lock": "re-resolves the lock (requirements*.txt) against the package index",
     "make docs": "the strict docs build, which make test runs before pytest",
 }
 

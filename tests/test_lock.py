@@ -1,4 +1,5 @@
-"""The lock (requirements/) agrees with pyproject.toml, and the check names every drift."""
+"""The lock (requirements.txt, requirements-torch.txt) agrees with pyproject.toml, and the check
+names every drift."""
 
 from __future__ import annotations
 

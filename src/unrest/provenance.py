@@ -1,5 +1,5 @@
 """What made a file of ours: the code (the git commit, and whether the tree had changes), the
-lock it was installed from (the SHA-256 of ``requirements/``'s lock files) and the versions
+lock it was installed from (the SHA-256 of its lock files, ``LOCK_FILES``) and the versions
 installed, so that a run directory or a results folder names the exact software behind it.
 
 Every format we write carries a version (``RUN_FORMAT`` in ``unrest.runs``, ``RESULTS_FORMAT``
@@ -27,7 +27,7 @@ from unrest._version import __version__
 SOURCE_ROOT = Path(__file__).resolve().parents[2]
 """The checkout holding this package when it is installed editable (else site-packages)."""
 
-LOCK_FILES = ("requirements/lock.txt", "requirements/torch.txt")
+LOCK_FILES = ("requirements.txt", "requirements-torch.txt")
 
 
 def format_problem(path: Path, found: Any, expected: int, what: str, remedy: str) -> str | None:
