@@ -93,12 +93,12 @@ def evaluate_run(task: str, method: str, run: Path, seed: int, out: Path, episod
     # targets (ESPER's: its largest expected-return label at t = 0, the paper's test).
     if spec["target"] is not None and method == "dt":
         overrides["target_return"] = spec["target"]
-    from unrest.methods import load_batch_planner
+    from unrest.methods import load_policy
     from unrest.runs import RunDirError
 
     try:
         if method == "unrest":  # the only method whose planner can refuse guided planning
-            load_batch_planner(run, **overrides)
+            load_policy(run, **overrides)
     except RunDirError as e:  # nothing segmented uncertain: the planner cannot be guided
         if "without dummy tokens" not in str(e):
             raise

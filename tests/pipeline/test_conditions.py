@@ -13,7 +13,7 @@ import torch
 
 from unrest.config import PRESETS, resolve_fit_config
 from unrest.data.windows import QUANTILE_LEVELS, pack, timestep_quantiles
-from unrest.methods import load_batch_planner
+from unrest.methods import load_policy
 from unrest.pipeline.fit import fit
 from unrest.pipeline.suites import ENTRIES
 from unrest.runs import RunDirError, load_decision_model, load_npz
@@ -126,7 +126,7 @@ def test_a_segmentation_outside_1_to_50_percent_warns(fitted, tmp_path: Path) ->
 def test_the_one_hot_reads_the_data_median_at_each_timestep(fitted) -> None:
     run, dataset, _ = fitted
     table = load_npz(run / "policy" / "global_targets.npz")["quantiles"]
-    planner = load_batch_planner(run, n_envs=1)
+    planner = load_policy(run, n_envs=1)
     fed = []
     obs = dataset.episodes[0].observations
     for t in range(8):
@@ -145,17 +145,17 @@ def test_the_one_hot_reads_the_data_median_at_each_timestep(fitted) -> None:
 def test_the_planner_resets_to_a_span_the_policy_was_trained_on(fitted) -> None:
     run, _, _ = fitted
     labels = load_npz(run / "uncertainty" / "labels.npz")
-    planner = load_batch_planner(run, n_envs=1, guided=False)
+    planner = load_policy(run, n_envs=1, guided=False)
     assert planner.reset_span == typical_reset_span(labels["span"], 10)
     assert planner.reset_span <= labels["span"].max()
-    paper = load_batch_planner(run, n_envs=1, guided=False, reset_span="horizon")
+    paper = load_policy(run, n_envs=1, guided=False, reset_span="horizon")
     assert paper.reset_span == 10
 
 
 def test_the_predictor_flags_the_states_training_put_in_uncertain_parts(fitted) -> None:
     run, _, _ = fitted
     labels = load_npz(run / "uncertainty" / "labels.npz")
-    planner = load_batch_planner(run)
+    planner = load_policy(run)
     predictor = planner.predictor
     assert isinstance(predictor, KNNPredictor)
     np.testing.assert_array_equal(predictor.u, labels["in_uncertain_part"].astype(np.float32))
@@ -168,7 +168,7 @@ def test_the_calibrated_hold_is_the_shortest_that_covers_the_uncertain_parts(fit
     run, _, config = fitted
     done = json.loads((run / "predictor" / "done.json").read_text())
     labels = load_npz(run / "uncertainty" / "labels.npz")
-    planner = load_batch_planner(run)
+    planner = load_policy(run)
     rows = np.arange(len(labels["u"]))  # the tiny run's episodes are all under 50k steps
     flags = leave_one_out_flags(planner.predictor, planner.predictor.states, rows)
     part, episode = labels["in_uncertain_part"].astype(bool), labels["episode_id"]
@@ -198,12 +198,12 @@ def test_the_papers_step_flags_stay_one_setting_away(fitted, tmp_path: Path) -> 
     config = replace(config, predictor=replace(config.predictor, target="step"))
     fit(config, dataset, tmp_path / "step", progress=False)
     labels = load_npz(tmp_path / "step" / "uncertainty" / "labels.npz")
-    planner = load_batch_planner(tmp_path / "step")
+    planner = load_policy(tmp_path / "step")
     assert isinstance(planner.predictor, KNNPredictor)
     np.testing.assert_allclose(planner.predictor.u, labels["u"].astype(np.float32))
     done = json.loads((tmp_path / "step" / "predictor" / "done.json").read_text())
     assert planner.hold == done["hold"] and done["target"] == "step"
-    assert load_batch_planner(tmp_path / "step", hold_uncertain=1).hold == 1
+    assert load_policy(tmp_path / "step", hold_uncertain=1).hold == 1
 
 
 def test_truncated_returns_learn_the_certain_steps_labels(fitted) -> None:
@@ -220,8 +220,8 @@ def test_a_policy_never_trained_on_the_dummy_token_is_not_fed_one(fitted, tmp_pa
     config = replace(config, segmentation=replace(config.segmentation, mode="fixed"))
     fit(config, dataset, tmp_path / "fixed", progress=False)
     with pytest.raises(RunDirError, match="without dummy tokens"):
-        load_batch_planner(tmp_path / "fixed")
-    planner = load_batch_planner(tmp_path / "fixed", guided=False)
+        load_policy(tmp_path / "fixed")
+    planner = load_policy(tmp_path / "fixed", guided=False)
     planner.act(dataset.episodes[0].observations[:1], np.zeros(1))
     assert planner.info["h"][0] > 0
     fixed = next(e for e in ENTRIES if e.name == "fixed-horizon segmentation")

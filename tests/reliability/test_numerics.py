@@ -10,7 +10,7 @@ import pytest
 
 from unrest.config import resolve_fit_config
 from unrest.data.episode import ActionSpec, Episode, EpisodeDataset
-from unrest.methods import load_batch_planner
+from unrest.methods import load_policy
 from unrest.pipeline.fit import fit
 from unrest.runs import load_npz
 
@@ -49,7 +49,7 @@ def test_training_uncertainty_and_planner_stay_finite(
         for stage in summaries.values():
             loss = stage.get("final_loss")
             assert loss is None or np.isfinite(loss)
-        planner = load_batch_planner(run, n_envs=2)
+        planner = load_policy(run, n_envs=2)
         rng = np.random.default_rng(1)
         for _ in range(12):
             obs = rng.normal(size=(2, 5)).astype(np.float32)

@@ -44,7 +44,7 @@ from unrest.data.windows import (
 from unrest.engine.inference import inference, resolve_device
 from unrest.envs import envs_per_process
 from unrest.evaluation.jobs import make_envs
-from unrest.methods import checked_run, load_batch_planner
+from unrest.methods import checked_run, load_policy
 from unrest.models.decision import DecisionTransformer
 from unrest.planning import BatchPlanner
 from unrest.rollout import Step, lockstep
@@ -178,11 +178,11 @@ def rollout_conditions(
     guided = True
     n_envs = min(episodes, 8, envs_per_process(env_id) or 8)
     try:
-        policy = load_batch_planner(run, n_envs=n_envs)
+        policy = load_policy(run, n_envs=n_envs)
     except RunDirError as e:  # a policy that never saw the dummy token: roll it out unguided
         if "without dummy tokens" not in str(e):
             raise
-        policy, guided = load_batch_planner(run, n_envs=n_envs, guided=False), False
+        policy, guided = load_policy(run, n_envs=n_envs, guided=False), False
     if not isinstance(policy, BatchPlanner):
         raise RunDirError(f"{run}: its method's policy is not a decision model's planner")
     planner = policy

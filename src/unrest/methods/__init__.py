@@ -30,9 +30,6 @@ from unrest.methods.registry import (
     unregister,
 )
 
-load_batch_planner = load_policy
-"""``load_policy`` by the name it had when only the planner's methods had one."""
-
 __all__ = [
     "FitContext",
     "MethodEntry",
@@ -41,7 +38,6 @@ __all__ = [
     "check_fitted",
     "checked_run",
     "config_class",
-    "load_batch_planner",
     "load_planner",
     "load_policy",
     "method_entry",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from tests.reliability.hostile.kit import (
+    COLLECT_ONE,
     ENV,
     EVAL_EXPERT,
     EVAL_RUN,
@@ -96,17 +97,7 @@ def arguments() -> list[Case]:
                 "argument",
                 f"collect --env-kwargs {value}",
                 _nothing,
-                (
-                    "collect",
-                    "--env",
-                    ENV,
-                    "--episodes",
-                    "1",
-                    "--out",
-                    "c.npz",
-                    "--env-kwargs",
-                    value,
-                ),
+                (*COLLECT_ONE, "c.npz", "--env-kwargs", value),
             )
         )
         cases.append(

@@ -11,6 +11,7 @@ from pathlib import Path
 from tests.reliability.hostile.arguments import arguments
 from tests.reliability.hostile.datasets import datasets
 from tests.reliability.hostile.kit import (
+    COLLECT_ONE,
     ENV,
     EVAL_EXPERT,
     EVAL_RUN,
@@ -246,16 +247,7 @@ def _resources() -> list[Case]:
                 "resource",
                 f"collect out {name}",
                 setup,
-                (
-                    "collect",
-                    "--env",
-                    ENV,
-                    "--episodes",
-                    "1",
-                    "--out",
-                    npz + (".npz" if "file/" in npz else ""),
-                    "--quiet",
-                ),
+                (*COLLECT_ONE, npz + (".npz" if "file/" in npz else ""), "--quiet"),
             ),
             Case(
                 "resource",
@@ -351,7 +343,7 @@ def _new_user() -> list[Case]:
             "new-user",
             "collect over the dataset",
             _with_data,
-            ("collect", "--env", ENV, "--episodes", "1", "--out", "data.npz", "--quiet"),
+            (*COLLECT_ONE, "data.npz", "--quiet"),
         ),
         Case(
             "new-user",

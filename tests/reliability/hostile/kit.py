@@ -23,6 +23,8 @@ from typer.testing import CliRunner
 from unrest.cli import app
 
 ENV = "unrest/ToyDriving-v0"
+COLLECT_ONE = ("collect", "--env", ENV, "--episodes", "1", "--out")
+"""One episode of the toy env collected into the path that follows."""
 # Fits of a malformed dataset must refuse before the first step; one step keeps an accepted
 # fit cheap where the data is legitimately odd.
 FIT = ("fit", "--method", "dt", "--preset", "tiny", "--steps", "1", "--device", "cpu", "--quiet")
