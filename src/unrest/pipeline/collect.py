@@ -39,6 +39,17 @@ def env_spaces(
     return spec, obs_space, act_space
 
 
+def refuse_existing_out(out: Path, command: str) -> None:
+    """Refuse an ``out`` that exists (a dataset, a folder, anything, a link included): the
+    dataset commands write a new dataset and never replace one."""
+    if out.exists() or out.is_symlink():
+        kind = "a directory" if out.is_dir() else "a file" if out.is_file() else "not a file"
+        raise ConfigError(
+            f"--out {out}: exists ({kind}); {command} writes a new dataset and never replaces "
+            "one: choose another --out, or delete it first"
+        )
+
+
 def expert_dataset(
     env_id: str,
     n_episodes: int,
@@ -108,12 +119,7 @@ def collect_dataset(
     ``out`` (a dataset, a folder, anything, a link included) is refused before any episode: a
     collect never replaces what is there."""
     check_seeds(seed, n_episodes)
-    if out.exists() or out.is_symlink():
-        kind = "a directory" if out.is_dir() else "a file" if out.is_file() else "not a file"
-        raise ConfigError(
-            f"--out {out}: exists ({kind}); collect writes a new dataset and never replaces "
-            "one: choose another --out, or delete it first"
-        )
+    refuse_existing_out(out, "collect")
     format_from_path(out)  # an output it cannot write: refused before the episodes are rolled
     kwargs = unrest.envs.with_rules(env_id, env_kwargs or {}, rules)
     spec, space, _ = env_spaces(env_id, kwargs)  # an env that cannot be built: now
