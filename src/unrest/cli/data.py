@@ -1,11 +1,12 @@
-"""``unrest collect`` (an env's expert -> a dataset) and ``unrest info`` (describe a dataset)."""
+"""``unrest collect`` (an env's expert -> a dataset), ``unrest make-dataset`` (D4RL's recipe of
+a locomotion dataset) and ``unrest info`` (describe a dataset)."""
 
 from __future__ import annotations
 
 import functools
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -23,6 +24,7 @@ from unrest.cli.options import (
 )
 from unrest.config import field_default, option_range
 from unrest.config.collect import CollectConfig
+from unrest.config.locomotion_data import KINDS, LocomotionDataConfig
 from unrest.config.rules import COLLECTION_RULES
 
 
@@ -66,6 +68,111 @@ def collect(
         rules=rules,
         settings=CollectConfig.of(dart_noise=dart_noise),
     )
+    typer.echo(f"wrote {path}")
+
+
+def _recipe_option(flag: str, name: str) -> Any:
+    """A make-dataset flag setting ``LocomotionDataConfig``'s field ``name``."""
+    return typer.Option(flag, **option_range(LocomotionDataConfig, name))
+
+
+def _recipe_default(name: str) -> Any:
+    return field_default(LocomotionDataConfig, name)
+
+
+@app.command("make-dataset")
+# SAC's policies are kept (with --policies) as soon as each is trained; the dataset is written
+# whole at the end.
+@functools.partial(
+    guard,
+    interrupted="interrupted; no dataset was written (policies already kept under --policies "
+    "are reused by the next run)",
+)
+def make_dataset(
+    env: Annotated[
+        str,
+        typer.Option(
+            "--env",
+            help="a locomotion env: unrest/{HalfCheetah,Hopper,Walker2d}-v5 or their "
+            "...Stochastic-v5 variant (DoC's action noise)",
+        ),
+    ],
+    kind: Annotated[
+        str,
+        typer.Option(
+            "--kind",
+            help=f"the dataset, one of {', '.join(KINDS)}: medium rolls out SAC stopped at "
+            "--target-score, medium-replay is that training's replay buffer, medium-expert "
+            "the medium rollouts plus an expert's (D4RL's recipe)",
+        ),
+    ],
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out",
+            help="the new Minari dataset directory (refused if it exists), summary.json "
+            "inside; under the Minari root its id is its relative path, e.g. "
+            "unrest/hopper-medium-v0",
+        ),
+    ],
+    seed: Annotated[
+        int,
+        typer.Option(
+            "--seed",
+            min=0,
+            help="the medium training's seed; the expert's training, the evaluations and the "
+            "rollouts use seeds derived from it",
+        ),
+    ] = 0,
+    sac_steps: Annotated[int, _recipe_option("--sac-steps", "sac_steps")] = _recipe_default(
+        "sac_steps"
+    ),
+    target_score: Annotated[
+        float, _recipe_option("--target-score", "target_score")
+    ] = _recipe_default("target_score"),
+    eval_every: Annotated[int, _recipe_option("--eval-every", "eval_every")] = _recipe_default(
+        "eval_every"
+    ),
+    eval_episodes: Annotated[
+        int, _recipe_option("--eval-episodes", "eval_episodes")
+    ] = _recipe_default("eval_episodes"),
+    expert_steps: Annotated[
+        int, _recipe_option("--expert-steps", "expert_steps")
+    ] = _recipe_default("expert_steps"),
+    transitions: Annotated[int, _recipe_option("--transitions", "transitions")] = _recipe_default(
+        "transitions"
+    ),
+    learning_starts: Annotated[
+        int, _recipe_option("--learning-starts", "learning_starts")
+    ] = _recipe_default("learning_starts"),
+    policies: Annotated[
+        Path | None,
+        typer.Option(
+            "--policies",
+            help="directory keeping the trained SAC policies (safetensors) and the replay "
+            "buffer: a later run with the same env, seed and settings reuses them instead of "
+            "training again (default: not kept)",
+        ),
+    ] = None,
+    quiet: QuietOpt = False,
+) -> None:
+    """Make one of D4RL's SAC datasets of a locomotion env (Fu et al. 2020,
+    arXiv:2004.07219): train SAC (stable-baselines3, the sac extra), roll its policies out,
+    and write a Minari dataset with the env's spec and a summary.json (sizes, returns,
+    normalized scores with D4RL's reference returns, the policies' scores, the settings, and
+    where they fall short of D4RL's sizes)."""
+    from unrest.pipeline.locomotion_data import make_dataset as make
+
+    settings = LocomotionDataConfig.of(
+        sac_steps=sac_steps,
+        target_score=target_score,
+        eval_every=eval_every,
+        eval_episodes=eval_episodes,
+        expert_steps=expert_steps,
+        transitions=transitions,
+        learning_starts=learning_starts,
+    )
+    path = make(env, kind, out, seed=seed, settings=settings, policies=policies, progress=not quiet)
     typer.echo(f"wrote {path}")
 
 

@@ -76,8 +76,7 @@ class LocomotionDataConfig:
         # medium-replay is the training's buffer, as large as the training went.
         if kind != "medium-replay" and self.transitions < RECIPE["transitions"]:
             notes.append(
-                f"{self.transitions:,} transitions per policy, not D4RL's "
-                f"{RECIPE['transitions']:,}"
+                f"{self.transitions:,} transitions per policy, not D4RL's {RECIPE['transitions']:,}"
             )
         if kind == "medium-expert" and self.expert_steps < RECIPE["expert_steps"]:
             notes.append(

@@ -86,9 +86,7 @@ def check_request(env_id: str, kind: str, out: Path, seed: int) -> None:
     if format_from_path(out) != "minari":
         raise ConfigError(f"--out {out}: make-dataset writes a Minari dataset: a directory path")
     if not mujoco_available():
-        raise ConfigError(
-            "the locomotion envs need the mujoco extra: pip install 'unrest[mujoco]'"
-        )
+        raise ConfigError("the locomotion envs need the mujoco extra: pip install 'unrest[mujoco]'")
     sac.require_sb3()
 
 
@@ -171,7 +169,7 @@ def expert_training(
 
 
 def rollout(
-    model: Any, env_id: str, transitions: int, seed: int, progress: bool, desc: str
+    model: Any, env_id: str, transitions: int, seed: int, progress: bool, desc: str = "rollouts"
 ) -> list[Episode]:
     """``model``'s sampled policy rolled out for ``transitions`` steps, episode ``i`` seeded
     ``seed + i``; the last episode is cut where the count is reached and ends truncated (one
@@ -265,7 +263,8 @@ def summary(
                               "source": REFERENCE_SOURCE},
         "env_version": ENV_VERSION_NOTE,
         "recipe": {"source": RECIPE_SOURCE, "seed": seed, "settings": settings.to_json(),
-                   "d4rl_sizes": RECIPE, "sac": sac.SAC_SETTINGS, "smaller_than_recipe": shortfalls},
+                   "d4rl_sizes": RECIPE, "sac": sac.SAC_SETTINGS,
+                   "smaller_than_recipe": shortfalls},
         "provenance": provenance(),
     }  # fmt: skip
 
@@ -285,18 +284,22 @@ def make_dataset(
     only once complete. Returns ``out``."""
     settings = settings or LocomotionDataConfig()
     check_request(env_id, kind, out, seed)
+    if policies is not None:  # kept policies of other settings: refused before any training
+        sac.kept_record(policies, "medium", _medium_key(env_id, seed, settings))
+        if kind == "medium-expert":
+            sac.kept_record(policies, "expert", _expert_key(env_id, seed, settings))
     spec, obs_space, _ = env_spaces(env_id, {})
     medium, replay = medium_training(env_id, seed, settings, policies, progress)
     trainings = {"medium": medium}
     if kind == "medium-replay":
         parts = {"replay": replay}
     else:
-        parts = {"medium": rollout(medium.model, env_id, settings.transitions,
-                                   stream_seed(seed, _MEDIUM_ROLLOUT), progress, "medium rollouts")}  # fmt: skip
+        seeds = stream_seed(seed, _MEDIUM_ROLLOUT)
+        parts = {"medium": rollout(medium.model, env_id, settings.transitions, seeds, progress)}
     if kind == "medium-expert":
-        trainings["expert"] = expert_training(env_id, seed, settings, policies, progress)
-        parts["expert"] = rollout(trainings["expert"].model, env_id, settings.transitions,
-                                  stream_seed(seed, _EXPERT_ROLLOUT), progress, "expert rollouts")  # fmt: skip
+        trainings["expert"] = expert = expert_training(env_id, seed, settings, policies, progress)
+        seeds = stream_seed(seed, _EXPERT_ROLLOUT)
+        parts["expert"] = rollout(expert.model, env_id, settings.transitions, seeds, progress)
     collection = {"recipe": RECIPE_SOURCE, "kind": kind, "seed": seed, **settings.to_json()}
     dataset = _dataset(env_id, [ep for episodes in parts.values() for ep in episodes], collection)
     save_dataset(dataset, out, env_spec=spec, observation_space=obs_space)

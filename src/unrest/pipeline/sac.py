@@ -242,19 +242,31 @@ def save_training(directory: Path, name: str, training: Training, key: dict[str,
     atomic_write_json(directory / f"{name}.json", {"key": key, "training": training.record()})
 
 
-def load_training(directory: Path, name: str, key: dict[str, Any]) -> Training | None:
-    """The training ``save_training`` kept under ``name`` with these settings, else None when
-    there is none; a ConfigError when the one there was trained with other settings."""
+def kept_record(directory: Path, name: str, key: dict[str, Any]) -> dict[str, Any] | None:
+    """The record of the training ``save_training`` kept under ``name``, or None where there is
+    none; a ConfigError where the one there was trained with other settings (or ``directory``
+    is no directory), so that a run refuses it before it trains anything."""
+    if directory.exists() and not directory.is_dir():
+        raise ConfigError(f"--policies {directory}: exists and is not a directory")
     document_path = directory / f"{name}.json"
     if not document_path.is_file():
         return None
     document = read_json(document_path)
-    if document.get("key") != key:
+    if not isinstance(document, dict) or document.get("key") != key:
+        found = document.get("key") if isinstance(document, dict) else document
         raise ConfigError(
-            f"--policies {directory}: its {name} policy was trained with {document.get('key')}, "
-            f"not {key}: choose another --policies directory"
+            f"--policies {directory}: its {name} policy was trained with {found}, not {key}: "
+            "choose another --policies directory"
         )
-    record = document["training"]
+    return dict(document["training"])
+
+
+def load_training(directory: Path, name: str, key: dict[str, Any]) -> Training | None:
+    """The training ``save_training`` kept under ``name`` with these settings (``kept_record``),
+    its policy's weights read as safetensors (anything else refused unread), else None."""
+    record = kept_record(directory, name, key)
+    if record is None:
+        return None
     model = new_sac(key["env_id"], key["seed"], buffer_size=1, learning_starts=0)
     model.policy.load_state_dict(load_tensors(directory / f"{name}.safetensors"))
     return Training(
