@@ -262,6 +262,7 @@ def test_every_command_explains_its_flags() -> None:
         "truncated",
         "predictor",
         "collect",
+        "make-dataset",
         "evaluate",
         "info",
         "demo",

@@ -242,3 +242,13 @@ def test_bad_input_is_one_error_line_and_nothing_written(
     lines = output.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], output
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+def test_help_explains_every_flag() -> None:
+    code, output = invoke("make-dataset", "--help")
+    assert code == 0
+    flags = ["--env", "--kind", "--out", "--seed", "--sac-steps", "--target-score",
+             "--eval-every", "--eval-episodes", "--expert-steps", "--transitions",
+             "--learning-starts", "--policies", "--quiet"]  # fmt: skip
+    assert all(flag in output for flag in flags)
+    assert "D4RL" in output and "medium-replay" in output

@@ -213,8 +213,9 @@ def replay_episodes(model: Any) -> list[Episode]:
     ends = np.flatnonzero(dones)
     if not dones[-1]:
         ends = np.append(ends, n - 1)
-    episodes, start = [], 0
-    for end in ends:
+    episodes: list[Episode] = []
+    start = 0
+    for end in (int(e) for e in ends):
         steps = end + 1 - start
         if steps >= MIN_EPISODE_STEPS:
             terminations, truncations = np.zeros(steps, bool), np.zeros(steps, bool)
