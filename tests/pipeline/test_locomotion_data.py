@@ -175,6 +175,10 @@ def test_kept_policies_are_reused_and_other_settings_refused(
                          policies=policies, progress=False)  # fmt: skip
     assert all(map(equal_episodes, load_dataset(again).episodes,
                    load_dataset(hopper["medium-expert"]).episodes))  # fmt: skip
+    replay = make_dataset(HOPPER, "medium-replay", tmp_path / "replay", settings=SMALL,
+                          policies=policies, progress=False)  # fmt: skip
+    assert all(map(equal_episodes, load_dataset(replay).episodes,
+                   load_dataset(hopper["medium-replay"]).episodes))  # fmt: skip
     other = LocomotionDataConfig.of(**{**SMALL.to_json(), "target_score": 50.0})
     with pytest.raises(ConfigError, match="medium policy was trained with"):
         make_dataset(HOPPER, "medium", tmp_path / "other", settings=other, policies=policies)

@@ -34,7 +34,7 @@ from tqdm import tqdm
 from unrest.config import ConfigError, check_seeds
 from unrest.config.locomotion_data import KINDS, RECIPE, LocomotionDataConfig
 from unrest.data.episode import Episode, EpisodeDataset, action_spec_from_space
-from unrest.data.io import describe_dataset, format_from_path, save_dataset
+from unrest.data.io import describe_dataset, format_from_path, load_dataset, save_dataset
 from unrest.data.validation import MIN_EPISODE_STEPS
 from unrest.envs.locomotion import (
     LOCOMOTION_IDS,
@@ -117,8 +117,6 @@ def medium_training(
     back, as ``medium-replay.npz``)."""
     key = _medium_key(env_id, seed, settings)
     if policies is not None and (kept := sac.load_training(policies, "medium", key)):
-        from unrest.data.io import load_dataset
-
         return kept, list(load_dataset(_replay_path(policies)).episodes)
     training = sac.train_sac(
         env_id,
@@ -169,14 +167,14 @@ def expert_training(
 
 
 def rollout(
-    model: Any, env_id: str, transitions: int, seed: int, progress: bool, desc: str = "rollouts"
+    model: Any, env_id: str, transitions: int, seed: int, progress: bool, role: str
 ) -> list[Episode]:
     """``model``'s sampled policy rolled out for ``transitions`` steps, episode ``i`` seeded
     ``seed + i``; the last episode is cut where the count is reached and ends truncated (one
     cut shorter than the loaders keep is left out, one step short of the count)."""
     episodes: list[Episode] = []
     total = 0
-    with tqdm(total=transitions, desc=desc, unit="step", disable=not progress) as bar:
+    with tqdm(total=transitions, desc=f"{role} rollouts", unit="step", disable=not progress) as bar:
         while total < transitions:
             chunk = min(_ROLLOUT_CHUNK, -(-(transitions - total) // MAX_EPISODE_STEPS))
             for episode in sac.sampled_episodes(model, env_id, chunk, seed + len(episodes)):
@@ -295,11 +293,15 @@ def make_dataset(
         parts = {"replay": replay}
     else:
         seeds = stream_seed(seed, _MEDIUM_ROLLOUT)
-        parts = {"medium": rollout(medium.model, env_id, settings.transitions, seeds, progress)}
+        parts = {
+            "medium": rollout(medium.model, env_id, settings.transitions, seeds, progress, "medium")
+        }
     if kind == "medium-expert":
         trainings["expert"] = expert = expert_training(env_id, seed, settings, policies, progress)
         seeds = stream_seed(seed, _EXPERT_ROLLOUT)
-        parts["expert"] = rollout(expert.model, env_id, settings.transitions, seeds, progress)
+        parts["expert"] = rollout(
+            expert.model, env_id, settings.transitions, seeds, progress, "expert"
+        )
     collection = {"recipe": RECIPE_SOURCE, "kind": kind, "seed": seed, **settings.to_json()}
     dataset = _dataset(env_id, [ep for episodes in parts.values() for ep in episodes], collection)
     save_dataset(dataset, out, env_spec=spec, observation_space=obs_space)

@@ -127,7 +127,7 @@ class Training:
     steps: int  # env steps trained (the replay buffer's size)
     evaluations: list[dict[str, float]] = field(default_factory=list)  # step, return, score
     target_reached: bool | None = None  # None: no target
-    seconds: float = 0.0  # wall-clock time of the training
+    seconds: float = 0.0  # wall-clock time of the training, its evaluations included
 
     @property
     def final_score(self) -> float:
