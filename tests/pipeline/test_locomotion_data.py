@@ -256,3 +256,18 @@ def test_help_explains_every_flag() -> None:
              "--learning-starts", "--policies", "--quiet"]  # fmt: skip
     assert all(flag in output for flag in flags)
     assert "D4RL" in output and "medium-replay" in output
+
+
+def test_training_stops_at_the_first_evaluation_that_reaches_the_target(tmp_path: Path) -> None:
+    # A random policy's normalized score on Hopper is about 1: a target of 0.5 is reached at
+    # the first evaluation, and the buffer holds the steps up to it.
+    settings = LocomotionDataConfig.of(**{**SMALL.to_json(), "sac_steps": 400, "target_score": 0.5})
+    out = make_dataset(HOPPER, "medium-replay", tmp_path / "early", settings=settings,
+                       progress=False)  # fmt: skip
+    medium = summary_of(out)["policies"]["medium"]
+    assert medium["target_reached"] is True and medium["steps"] == SMALL.eval_every
+    assert [e["step"] for e in medium["evaluations"]] == [SMALL.eval_every]
+    # Every step up to it, but for an episode the stop left 1 step long (the loaders skip
+    # those; here the last one is).
+    assert SMALL.eval_every - 1 <= len(load_dataset(out)) <= SMALL.eval_every
+    assert not any("target" in s for s in summary_of(out)["recipe"]["smaller_than_recipe"])
