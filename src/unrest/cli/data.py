@@ -5,7 +5,7 @@ from __future__ import annotations
 import functools
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -21,8 +21,9 @@ from unrest.cli.options import (
     load_data,
     rules_option,
 )
-from unrest.config import field_default, option_range
+from unrest.config import ConfigError, field_default, option_range
 from unrest.config.collect import CollectConfig
+from unrest.config.confound import ConfoundConfig
 from unrest.config.rules import COLLECTION_RULES
 
 
@@ -69,6 +70,14 @@ def collect(
     typer.echo(f"wrote {path}")
 
 
+def _check_option(name: str) -> Any:
+    """The --confound flag setting ``ConfoundConfig``'s field ``name``: its range and help."""
+    keywords = option_range(ConfoundConfig, name)
+    return typer.Option(
+        f"--{name.replace('_', '-')}", **{**keywords, "help": f"--confound: {keywords['help']}"}
+    )
+
+
 @app.command()
 @guard
 def info(
@@ -76,9 +85,56 @@ def info(
     keys: KeysOpt = None,
     action_low: ActionLowOpt = None,
     action_high: ActionHighOpt = None,
+    confound: Annotated[
+        bool,
+        typer.Option(
+            "--confound",
+            help="run the data check before any training: how much of the action's residual "
+            "given the state the return's residual explains, per decision context, and which "
+            "recorded hidden draws move the return (prints a table; see --json, --out)",
+        ),
+    ] = False,
+    horizon: Annotated[int, _check_option("horizon")] = field_default(ConfoundConfig, "horizon"),
+    folds: Annotated[int, _check_option("folds")] = field_default(ConfoundConfig, "folds"),
+    neighbours: Annotated[int, _check_option("neighbours")] = field_default(
+        ConfoundConfig, "neighbours"
+    ),
+    top_share: Annotated[float, _check_option("top_share")] = field_default(
+        ConfoundConfig, "top_share"
+    ),
+    max_steps: Annotated[int, _check_option("max_steps")] = field_default(
+        ConfoundConfig, "max_steps"
+    ),
+    seed: Annotated[int, _check_option("seed")] = field_default(ConfoundConfig, "seed"),
+    as_json: Annotated[
+        bool, typer.Option("--json", help="--confound: print the check's JSON, not the table")
+    ] = False,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="--confound: also write the check's JSON here")
+    ] = None,
 ) -> None:
-    """Describe a dataset: sizes, action space, episode lengths and returns."""
+    """Describe a dataset: sizes, action space, episode lengths and returns. With --confound,
+    the data check of whether return conditioning has anything to act on (or be misled by)."""
     from unrest.data.io import describe_dataset
 
+    if not confound and (as_json or out is not None):
+        raise ConfigError("--json and --out go with --confound")
     dataset = load_data(data, keys, action_low, action_high)
-    typer.echo(json.dumps(describe_dataset(dataset), indent=2, default=str))
+    if not confound:
+        typer.echo(json.dumps(describe_dataset(dataset), indent=2, default=str))
+        return
+    from unrest.evaluation.confound import confound_check, confound_table
+    from unrest.files import atomic_write_json, finite_or_none
+
+    settings = ConfoundConfig.of(
+        horizon=horizon,
+        folds=folds,
+        neighbours=neighbours,
+        top_share=top_share,
+        max_steps=max_steps,
+        seed=seed,
+    )
+    report = finite_or_none(confound_check(dataset, settings))
+    if out is not None:
+        atomic_write_json(out, report)
+    typer.echo(json.dumps(report, indent=1) if as_json else confound_table(report))
