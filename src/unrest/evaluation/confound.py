@@ -57,7 +57,6 @@ from unrest.config.confound import ConfoundConfig
 from unrest.data.episode import EpisodeDataset
 from unrest.data.windows import PackedDataset, pack
 from unrest.envs.toy_driving import ToyDrivingConfig
-from unrest.envs.town.config import D_MAX, OBS_EXTENDED_NAMES, OBS_NAMES
 
 CONFOUND_LINK = 0.3
 """A link (eta, on a correlation's scale) at least this large names a confound (issue 25)."""
@@ -84,6 +83,9 @@ def _toy_contexts(obs: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def _town_contexts(obs: np.ndarray) -> dict[str, np.ndarray]:
+    # Here, not at the top: the town package imports SUMO (the optional ``town`` extra).
+    from unrest.envs.town.config import D_MAX, OBS_EXTENDED_NAMES, OBS_NAMES
+
     names = OBS_EXTENDED_NAMES if obs.shape[1] == len(OBS_EXTENDED_NAMES) else OBS_NAMES
 
     def near(name: str) -> np.ndarray:
