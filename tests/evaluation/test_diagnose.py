@@ -16,7 +16,7 @@ from unrest.data.windows import pack
 from unrest.evaluation.diagnose import condition_sensitivity, relabel
 from unrest.methods import checked_run
 from unrest.runs import load_decision_model, load_npz, read_data_document
-from unrest.uncertainty.predictors import KNNPredictor, leave_one_out_flags
+from unrest.uncertainty.predictors import KNNPredictor, leave_episode_out_flags
 
 
 def test_diagnose_writes_every_section_and_report_draws_it(unrest_run: Path, toy_data: Path):  # noqa: F811
@@ -27,7 +27,7 @@ def test_diagnose_writes_every_section_and_report_draws_it(unrest_run: Path, toy
     )  # fmt: skip
     assert code == 0, output
     d = json.loads(out.read_text())
-    assert d["data_is_the_runs_own"] and d["flagging"]["leave_one_out"]
+    assert d["data_is_the_runs_own"] and d["flagging"]["leave_episode_out"]
     sens = d["condition_sensitivity"]
     assert set(sens) == {"span_return", "global_return"}
     assert all(math.isfinite(v) and v >= 0 for v in sens.values())
@@ -78,16 +78,42 @@ def test_a_policy_that_ignores_its_condition_reads_zero(unrest_run: Path, toy_da
     assert condition_sensitivity(policy, *args)["span_return"] == pytest.approx(0.0, abs=1e-6)
 
 
-def test_leave_one_out_flags_match_a_loop() -> None:
+def test_leave_episode_out_flags_match_a_loop() -> None:
     rng = np.random.default_rng(0)
     states = rng.normal(size=(300, 3)).astype(np.float32)
+    episode = np.repeat(np.arange(30), rng.multinomial(300 - 30, np.ones(30) / 30) + 1)
     u = (rng.random(300) < 0.2) * 5.0
     predictor = KNNPredictor(states, u, eps=1.0, neighbours=4, backend="exact")
-    flags = leave_one_out_flags(predictor, states, np.arange(300))
-    for i in range(0, 300, 7):
+    flags = leave_episode_out_flags(predictor, states, np.arange(300), episode)
+    for i in range(300):
         d = ((states - states[i]) ** 2).sum(axis=1)
-        d[i] = np.inf
+        d[episode == episode[i]] = np.inf
         assert flags[i] == (u[np.argsort(d)[:4]].mean() > 1.0), i
-    # A subset of its states, named by their rows: each still leaves only itself out.
+    # A subset of its states, named by their rows: each still leaves out only its episode.
     rows = np.arange(5, 300, 11)
-    np.testing.assert_array_equal(leave_one_out_flags(predictor, states[rows], rows), flags[rows])
+    np.testing.assert_array_equal(
+        leave_episode_out_flags(predictor, states[rows], rows, episode), flags[rows]
+    )
+
+
+def test_a_state_is_not_its_own_episodes_neighbour() -> None:
+    """Episode 0's states lie close together, far from every other; all of them are labelled
+    uncertain, no other state is. Leaving out only the state itself, its own episode's other
+    steps would vote it uncertain; left out whole, its neighbours are other episodes' states.
+    The search widens until it finds them (more rounds than the first k + 4k neighbours)."""
+    rng = np.random.default_rng(2)
+    own = (100.0 + 0.01 * rng.normal(size=(60, 2))).astype(np.float32)
+    others = rng.normal(size=(200, 2)).astype(np.float32)
+    states = np.concatenate([own, others])
+    episode = np.concatenate([np.zeros(60, np.int64), 1 + np.arange(200) // 10])
+    u = np.concatenate([np.ones(60), np.zeros(200)])
+    predictor = KNNPredictor(states, u, eps=0.5, neighbours=5, backend="kdtree")
+    assert predictor.uncertain(own).all()  # in-sample: its own steps are its neighbours
+    flags = leave_episode_out_flags(predictor, states, np.arange(260), episode)
+    assert not flags[:60].any()
+    # Fewer than k states outside the episode: what the other episodes hold is all it reads.
+    lone = KNNPredictor(states[:64], u[:64], eps=0.5, neighbours=5, backend="exact")
+    np.testing.assert_array_equal(
+        leave_episode_out_flags(lone, states[:64], np.arange(64), episode[:64]),
+        np.r_[np.zeros(60, bool), np.ones(4, bool)],
+    )

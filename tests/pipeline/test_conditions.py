@@ -17,7 +17,7 @@ from unrest.methods import load_policy
 from unrest.pipeline.fit import fit
 from unrest.pipeline.suites import ENTRIES
 from unrest.runs import RunDirError, load_decision_model, load_npz
-from unrest.uncertainty.predictors import KNNPredictor, leave_one_out_flags
+from unrest.uncertainty.predictors import KNNPredictor, leave_episode_out_flags
 from unrest.uncertainty.segment import hold_coverage, span_statistics, typical_reset_span
 
 
@@ -170,7 +170,9 @@ def test_the_calibrated_hold_is_the_shortest_that_covers_the_uncertain_parts(fit
     labels = load_npz(run / "uncertainty" / "labels.npz")
     planner = load_policy(run)
     rows = np.arange(len(labels["u"]))  # the tiny run's episodes are all under 50k steps
-    flags = leave_one_out_flags(planner.predictor, planner.predictor.states, rows)
+    flags = leave_episode_out_flags(
+        planner.predictor, planner.predictor.states, rows, labels["episode_id"]
+    )
     part, episode = labels["in_uncertain_part"].astype(bool), labels["episode_id"]
     holds = np.arange(1, config.segmentation.min_uncertain + 1)
     covered, _ = hold_coverage(flags, part, episode, holds)

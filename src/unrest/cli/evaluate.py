@@ -175,8 +175,9 @@ def diagnose(
     """Check that the policy reads its conditions and that they lie where training put them:
     condition sensitivity on DATA's windows (pass data the run was not trained on for a
     held-out reading), u at t = 0 against eps, uncertain shares by timestep, the predictor's
-    flags (leave-one-out on the run's own data) and, with --env, the global-return bins the
-    planner feeds against those it realises. `unrest report RUN` draws the figure again."""
+    flags (on the run's own data each state's episode left out of its neighbours) and, with
+    --env, the global-return bins the planner feeds against those it realises. `unrest
+    report RUN` draws the figure again."""
     from unrest.evaluation.diagnose import diagnose as run_diagnose
     from unrest.evaluation.figures.diagnostics import plot_diagnostics
     from unrest.files import atomic_write_json, finite_or_none

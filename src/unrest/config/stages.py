@@ -247,7 +247,7 @@ class PlannerConfig:
         0,
         "steps the dummy token is kept once the predictor flags a state: 0 is the hold the fit "
         "calibrated, the smallest (at most c) whose dummy token covers 90% of the training "
-        "episodes' uncertain-part steps under leave-one-out flags; 1 is Algorithm 1 (every "
+        "episodes' uncertain-part steps under leave-episode-out flags; 1 is Algorithm 1 (every "
         "state on its own)",
         ge=0,
     )

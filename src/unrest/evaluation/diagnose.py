@@ -10,10 +10,10 @@ Each section answers one way an UNREST run can fail while every loss looks fine:
   A condition the policy ignores reads ~0.
 * ``labels``: u_t at t = 0 (the empty-history step that is never labelled) against eps, the
   shares of uncertain steps and of steps in uncertain parts, and those shares per timestep.
-* ``flagging``: the share of the data's states the test-time predictor flags (leave-one-out
-  when ``--data`` is the run's own data) against the share of what it is meant to flag
-  (steps in uncertain parts, or uncertain steps with ``predictor.target = step``), with its
-  recall.
+* ``flagging``: the share of the data's states the test-time predictor flags (each state's
+  own episode left out of its neighbours when ``--data`` is the run's own data) against the
+  share of what it is meant to flag (steps in uncertain parts, or uncertain steps with
+  ``predictor.target = step``), with its recall.
 * ``rollouts`` (with ``--env``): per planner step, the global-return bin fed against the bin of
   the return actually realised from there, the share of steps whose fed bin holds < 1% of the
   training steps, the share of steps on the dummy token, and the spans asked for.
@@ -59,7 +59,7 @@ from unrest.runs import (
     run_eps,
 )
 from unrest.uncertainty.estimate import label_uncertainty, without_empty_history
-from unrest.uncertainty.predictors import leave_one_out_flags, load_predictor
+from unrest.uncertainty.predictors import leave_episode_out_flags, load_predictor
 from unrest.uncertainty.segment import nearest_seen_span, segment_dataset
 
 RARE_BIN = 0.01  # a one-hot bin holding less than this share of training steps is "rare"
@@ -265,7 +265,8 @@ def diagnose(
     packed = pack(dataset, norm)
     policy = load_decision_model(run / "policy", "policy", torch.device("cpu"))
     # The run's own data: same size and the same normalisation statistics (names vary with
-    # how a dataset was saved), so its states sit in the predictor and leave-one-out applies.
+    # how a dataset was saved), so its states sit in the predictor and their episodes are left
+    # out of their neighbours.
     own_norm = dataset.norm_stats()
     own = (
         len(dataset) == data_doc["n_transitions"]
@@ -304,14 +305,16 @@ def diagnose(
         if config.planner.guided and is_finished(run, "predictor"):
             predictor = load_predictor(run / "predictor")
             flags = (
-                leave_one_out_flags(predictor, packed.states, np.arange(packed.n_steps))
+                leave_episode_out_flags(
+                    predictor, packed.states, np.arange(packed.n_steps), packed.episode_id
+                )
                 if own
                 else np.asarray(predictor.uncertain(packed.states), bool)
             )
             target = "in_uncertain_part" if config.predictor.target == "part" else "uncertain_step"
             labelled_uncertain = labels[target].astype(bool)
             report["flagging"] = {
-                "leave_one_out": bool(own),
+                "leave_episode_out": bool(own),
                 "target": config.predictor.target,
                 "share_flagged": float(flags.mean()),
                 "share_labelled_uncertain": float(labelled_uncertain.mean()),

@@ -28,7 +28,7 @@ from unrest.uncertainty.predictors import (
     HeuristicPredictor,
     KNNPredictor,
     NetworkPredictor,
-    leave_one_out_flags,
+    leave_episode_out_flags,
 )
 from unrest.uncertainty.segment import (
     hold_coverage,
@@ -157,16 +157,18 @@ HOLD_COVERAGE = 0.9  # share of the training's uncertain-part steps the dummy to
 def calibrate_hold(ctx: FitContext, predictor: Any, in_part: np.ndarray) -> dict[str, Any]:
     """The planner's default dummy-token hold: the smallest h (at most c) such that holding
     the dummy token h steps after each flag covers HOLD_COVERAGE of the training's steps in
-    uncertain parts, measured on whole training episodes (up to 50k steps) with leave-one-out
-    flags. A single test-time flag covers less than a part: flags flicker where neighbours
-    straddle a part's border, and the paper's step flags mark only a part's revealing step."""
+    uncertain parts, measured on whole training episodes (up to 50k steps) with each state's
+    own episode left out of its neighbours (leave-episode-out flags: a test-time state is of
+    no training episode). A single test-time flag covers less than a part: flags flicker where
+    neighbours straddle a part's border, and the paper's step flags mark only a part's
+    revealing step."""
     packed, c = ctx.packed, ctx.config.segmentation.min_uncertain
     rng = np.random.default_rng([ctx.config.seed, 29])
     order = rng.permutation(int(packed.episode_id.max()) + 1)
     lengths = np.bincount(packed.episode_id)
     chosen = order[: max(1, int(np.searchsorted(np.cumsum(lengths[order]), 50_000)) + 1)]
     rows = np.flatnonzero(np.isin(packed.episode_id, chosen))
-    flags = leave_one_out_flags(predictor, packed.states[rows], rows)
+    flags = leave_episode_out_flags(predictor, packed.states[rows], rows, packed.episode_id)
     holds = np.arange(1, c + 1)
     parts, certain = hold_coverage(flags, in_part[rows], packed.episode_id[rows], holds)
     enough = np.flatnonzero(parts >= HOLD_COVERAGE)

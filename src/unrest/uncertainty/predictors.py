@@ -333,17 +333,52 @@ def load_predictor(directory: Path) -> UncertaintyPredictor:
     return HeuristicPredictor(checked.dims, checked.thresholds, checked.below)
 
 
-def leave_one_out_flags(predictor: Any, states: np.ndarray, index: np.ndarray) -> np.ndarray:
+def other_episode_neighbours(
+    predictor: KNNPredictor, states: np.ndarray, own: np.ndarray, episode_id: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The predictor's k nearest rows to each of ``states`` [M, obs_dim] among the rows of
+    episodes other than ``own`` [M] (``episode_id`` [N]: the episode of each of its rows):
+    ([M, k] row indices, [M, k] bool which of them count, nearest first).
+
+    Searched in rounds: the 5k nearest rows first, then 4x as many for the rows still short
+    of k other-episode rows, up to k + the length of the row's own episode, which holds k of
+    them whatever the own episode's states are. Most rows end in the first round; a row of an
+    episode that holds all but fewer than k rows keeps what the other episodes have."""
+    k, n = predictor.k, len(predictor.u)
+    enough = np.minimum(k + np.bincount(episode_id)[own], n)  # [M] a width that surely does
+    found = np.zeros((len(states), k), dtype=np.int64)
+    counts = np.zeros((len(states), k), dtype=bool)
+    todo, width = np.arange(len(states)), 5 * k
+    while todo.size:
+        width = min(width, int(enough[todo].max()))
+        idx = predictor.index.query(states[todo], width)  # [B, width]
+        other = episode_id[idx] != own[todo, None]
+        done = (other.sum(axis=1) >= k) | (width >= enough[todo])
+        # The first k other-episode neighbours of each row, in the search's (nearest) order.
+        first = np.argsort(~other[done], axis=1, kind="stable")[:, :k]
+        found[todo[done]] = np.take_along_axis(idx[done], first, axis=1)
+        counts[todo[done]] = np.take_along_axis(other[done], first, axis=1)
+        todo, width = todo[~done], 4 * width
+    return found, counts
+
+
+def leave_episode_out_flags(
+    predictor: Any, states: np.ndarray, index: np.ndarray, episode_id: np.ndarray
+) -> np.ndarray:
     """[M] the flags of the predictor's own training states ``states`` [M, obs_dim], whose rows
-    in its data are ``index`` [M]: a kNN predictor leaves each state's own entry out of its
-    neighbours (else every labelled state votes for itself); other predictors are asked."""
+    in its data are ``index`` [M], ``episode_id`` [N] the episode of each of its rows: a kNN
+    predictor leaves each state's whole episode out of its neighbours. Leaving out only the
+    state itself is nearly in-sample: a state's nearest dataset states are mostly its own
+    episode's neighbouring steps (54% of the 5 nearest on the town's data), which share its
+    labels. Other predictors are asked."""
     if not isinstance(predictor, KNNPredictor):
         return np.asarray(predictor.uncertain(states), bool)
     flags = np.empty(len(states), bool)
     for lo in range(0, len(states), 4096):
-        idx = predictor.index.query(states[lo : lo + 4096], predictor.k + 1)  # [B, k + 1]
-        keep = idx != index[lo : lo + 4096, None]
-        keep[keep.all(axis=1), -1] = False  # own entry not found (a duplicate): drop the farthest
-        u = np.where(keep, predictor.u[idx], 0.0).sum(axis=1) / predictor.k
-        flags[lo : lo + len(idx)] = u > predictor.eps
+        block = slice(lo, lo + 4096)
+        idx, counts = other_episode_neighbours(
+            predictor, states[block], episode_id[index[block]], episode_id
+        )
+        u = np.where(counts, predictor.u[idx], 0.0).sum(axis=1) / np.maximum(counts.sum(1), 1)
+        flags[block] = u > predictor.eps
     return flags
