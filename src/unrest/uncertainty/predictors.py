@@ -11,6 +11,9 @@ Each maps normalised states ``[B, obs_dim]`` to a score and a certain/uncertain 
   (a decision stump); uncertain when any stump fires.
 
 All save as a JSON document plus safetensors arrays, and rebuild from them without pickles.
+``leave_episode_out_flags`` asks a predictor about its own training states as about fresh
+ones: a kNN predictor leaves each state's whole episode out of its neighbours, not only the
+state (docs/method.md §5).
 """
 
 from __future__ import annotations
