@@ -19,11 +19,12 @@ light, stop, junction approach and free road, read from the raw observation; ``a
 every dataset) and per action dimension and return, the report gives
 
 * ``correlation``: Pearson's r between the action's and the return's residuals, signed;
-* ``explained_share``: the share of the action residual's variance that the return residual
-  explains given the state: the squared-error gain of a cross-fitted kNN of the action
-  residual on (state, return residual) over the same kNN with the return residual shuffled
-  (``explained_share``). It catches a link that is not linear: the toy's gambles end in the
-  best and the worst returns, so their linear correlation is small;
+* ``explained_share``: the share of the action residual that the return residual explains
+  given the state: among each step's 5k nearest states of other folds, the mean action
+  residual of the k whose return residuals are nearest its own against the mean of all 5k,
+  as 1 - the ratio of their mean squared errors (``errors_given_return``). It catches a link
+  that is not linear: the toy's gambles end in the best and the worst returns, so their
+  linear correlation is small;
 * ``of_action_variance``: ``explained_share`` as a share of the action's whole variance there;
 * ``high_return_shift``: the mean action residual of the steps whose return residual lies in
   the top ``top_share`` of the context, in units of the action residual's std: what asking for
@@ -50,7 +51,6 @@ from dataclasses import asdict, replace
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from unrest.config import ConfigError
 from unrest.config.confound import ConfoundConfig
@@ -135,53 +135,65 @@ def episode_folds(episode_id: np.ndarray, folds: int, seed: int) -> np.ndarray:
     return fold_of_episode[episode_id]
 
 
+def nearest(points: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
+    """[Q, k] rows of ``points`` [P, d] nearest each query, nearest first.
+
+    Brute force on BLAS, a block of queries at a time: in the town's 37 dimensions a KD-tree
+    degrades to brute force and is slower (50k states, 5 folds: 31 s a pass against 17 s on a
+    loaded machine); ``knn.ExactIndex`` re-ranks each query on its own, for a planner's
+    one-state latency.
+    """
+    x = np.ascontiguousarray(points, dtype=np.float32)
+    sq = (x.astype(np.float64) ** 2).sum(axis=1).astype(np.float32)
+    block = max(1, (1 << 24) // max(len(x), 1))  # <= 64 MB of scores
+    out = np.empty((len(queries), k), dtype=np.int64)
+    for lo in range(0, len(queries), block):
+        scores = sq[None, :] - 2.0 * (queries[lo : lo + block].astype(np.float32) @ x.T)
+        part = np.argpartition(scores, k - 1, axis=1)[:, :k] if k < len(x) else None
+        if part is None:
+            part = np.broadcast_to(np.arange(len(x)), (len(scores), len(x)))
+        order = np.argsort(np.take_along_axis(scores, part, axis=1), axis=1, kind="stable")
+        out[lo : lo + block] = np.take_along_axis(part, order, axis=1)
+    return out
+
+
+def other_fold_neighbours(states: np.ndarray, fold: np.ndarray, k: int) -> np.ndarray:
+    """[N, k'] rows of the k nearest states of other folds to each state, nearest first
+    (k' = k, or fewer where the other folds hold fewer states)."""
+    k = min(k, int(min((fold != f).sum() for f in np.unique(fold))))
+    out = np.empty((len(states), k), dtype=np.int64)
+    for f in np.unique(fold):
+        test, train = fold == f, np.flatnonzero(fold != f)
+        out[test] = train[nearest(states[train], states[test], k)]
+    return out
+
+
 def cross_fitted_residuals(
     states: np.ndarray, targets: np.ndarray, fold: np.ndarray, neighbours: int
 ) -> np.ndarray:
     """targets [N, m] minus the mean target of each state's k nearest states in other folds."""
-    out = np.empty(targets.shape, dtype=np.float64)
-    for f in np.unique(fold):
-        test, train = fold == f, fold != f
-        k = min(neighbours, int(train.sum()))
-        _, idx = cKDTree(states[train]).query(states[test], k=k)
-        idx = np.asarray(idx).reshape(int(test.sum()), k)
-        out[test] = targets[test] - targets[train][idx].mean(axis=1)
-    return out
+    return targets - targets[other_fold_neighbours(states, fold, neighbours)].mean(axis=1)
 
 
-def _shuffled_within(values: np.ndarray, fold: np.ndarray, seed: int) -> np.ndarray:
-    """``values`` permuted among the steps of each fold: the same distribution, no link."""
-    out = values.copy()
-    rng = np.random.default_rng([seed, 7])
-    for f in np.unique(fold):
-        rows = np.flatnonzero(fold == f)
-        out[rows] = values[rng.permutation(rows)]
-    return out
-
-
-def explained_share(
-    states: np.ndarray,
+def errors_given_return(
     action_residuals: np.ndarray,
     return_residual: np.ndarray,
-    fold: np.ndarray,
+    pool: np.ndarray,
     neighbours: int,
-    seed: int,
-) -> np.ndarray:
-    """[N, m] how much of each action residual the return residual explains given the state,
-    per step as a squared-error gain: (error with a shuffled return) - (error with the return)
-    of a cross-fitted kNN on (state, return residual). The shuffled fit has the same features,
-    distribution and smoothing, so what a kNN on the state alone leaves in the residuals does
-    not count as the return's. The z-scored return is weighted by sqrt(obs_dim): a normalised
-    state's squared distances sum obs_dim unit-variance features, so the return weighs like
-    the whole state (a smaller weight lets the state's features drown it)."""
-    z = (return_residual - return_residual.mean()) / max(float(return_residual.std()), 1e-12)
-    z = z * np.sqrt(states.shape[1])
-    errors = []
-    for column in (z, _shuffled_within(z, fold, seed)):
-        joint = np.column_stack([states, column]).astype(np.float32)
-        fit = cross_fitted_residuals(joint, action_residuals, fold, neighbours)
-        errors.append(fit**2)
-    return errors[1] - errors[0]
+) -> tuple[np.ndarray, np.ndarray]:
+    """([N, m], [N, m]) squared errors of two fits of the action residuals [N, m] from the
+    same ``pool`` [N, K] of each step's nearest states of other folds (K > k): the mean of the
+    k of them whose return residuals are nearest the step's, and the mean of all K.
+
+    The first knows the state and the return, the second the state alone; both read the same
+    neighbourhood, so the state's own structure is matched alike (a kNN on the state and the
+    return together would trade one for the other). A return that says nothing makes the
+    first only noisier (~1/k against ~1/K of the residual's variance)."""
+    gap = np.abs(return_residual[pool] - return_residual[:, None])  # [N, K]
+    closest = np.argpartition(gap, neighbours - 1, axis=1)[:, :neighbours]
+    given_return = action_residuals[np.take_along_axis(pool, closest, axis=1)].mean(axis=1)
+    given_state = action_residuals[pool].mean(axis=1)
+    return (action_residuals - given_return) ** 2, (action_residuals - given_state) ** 2
 
 
 def _safe_correlation(a: np.ndarray, b: np.ndarray) -> float | None:
@@ -190,23 +202,24 @@ def _safe_correlation(a: np.ndarray, b: np.ndarray) -> float | None:
     return float(np.corrcoef(a, b)[0, 1])
 
 
+POOL = 5  # the return's fit picks k of each step's POOL x k nearest other-fold states
 MIN_CONTEXT_STEPS = 20  # fewer steps than this in a context: no numbers for it
 
 
 def link(
     action_residual: np.ndarray,
     return_residual: np.ndarray,
-    gain: np.ndarray,
+    errors: tuple[np.ndarray, np.ndarray],
     action: np.ndarray,
     top_share: float,
 ) -> dict[str, float | None]:
     """What the return's residual says about one action dimension's residual on one context's
-    steps; ``gain`` is ``explained_share``'s per-step column for it (module docstring)."""
+    steps; ``errors`` are ``errors_given_return``'s columns for it (module docstring)."""
     a, r = action_residual, return_residual
     var_a = float(a.var())
     if len(a) < MIN_CONTEXT_STEPS or var_a < 1e-12:
         return dict.fromkeys(LINK_KEYS)
-    explained = float(gain.mean()) / var_a
+    explained = 1.0 - float(errors[0].mean()) / max(float(errors[1].mean()), 1e-12)
     top = r >= np.quantile(r, 1.0 - top_share)
     return {
         "correlation": _safe_correlation(a, r),
@@ -241,6 +254,8 @@ def hidden_draws(dataset: EpisodeDataset) -> dict[str, dict[str, float | int | N
         if not numeric or any((v != v[0]).any() for v in values):
             continue
         per_episode = np.array([float(v[0]) for v in values])
+        if per_episode.std() == 0:  # the same in every episode: no draw (the town's revealed)
+            continue
         out[key] = {
             "episodes": len(per_episode),
             "mean": float(per_episode.mean()),
@@ -253,10 +268,18 @@ def hidden_draws(dataset: EpisodeDataset) -> dict[str, dict[str, float | int | N
 # The check
 
 
+ACTION_NAMES: dict[str, tuple[str, ...]] = {
+    "unrest/ToyDriving-v0": ("speed_cmd",),
+    "unrest/Town-v0": ("steering", "target_speed"),
+}
+"""Env id -> the names of its action dimensions; other datasets' read action_0, action_1..."""
+
+
 def action_names(dataset: EpisodeDataset) -> list[str]:
     spec = dataset.action_spec
     n = spec.n if spec.is_discrete else spec.dim
-    return [f"action_{i}" for i in range(n)]
+    named = ACTION_NAMES.get(dataset.env_id, ())
+    return list(named) if len(named) == n else [f"action_{i}" for i in range(n)]
 
 
 def sample_episodes(dataset: EpisodeDataset, max_steps: int, seed: int) -> EpisodeDataset:
@@ -291,13 +314,12 @@ def confound_check(
     }
     actions = packed.actions.astype(np.float64)  # Box scaled to [-1, 1]; discrete one-hot
     targets = np.column_stack([actions, *returns.values()])
-    residuals = cross_fitted_residuals(packed.states, targets, fold, settings.neighbours)
+    pool = other_fold_neighbours(packed.states, fold, POOL * settings.neighbours)
+    k = min(settings.neighbours, pool.shape[1])
+    residuals = targets - targets[pool[:, :k]].mean(axis=1)
     act_res = residuals[:, : actions.shape[1]]
     ret_res = dict(zip(returns, residuals[:, actions.shape[1] :].T, strict=True))
-    gains = {
-        kind: explained_share(packed.states, act_res, r, fold, settings.neighbours, settings.seed)
-        for kind, r in ret_res.items()
-    }
+    errors = {kind: errors_given_return(act_res, r, pool, k) for kind, r in ret_res.items()}
     names = action_names(read)
     report_contexts: dict[str, Any] = {}
     for context, mask in contexts(read).items():
@@ -313,7 +335,7 @@ def confound_check(
                     kind: link(
                         act_res[mask, j],
                         r[mask],
-                        gains[kind][mask, j],
+                        (errors[kind][0][mask, j], errors[kind][1][mask, j]),
                         actions[mask, j],
                         settings.top_share,
                     )
@@ -351,7 +373,7 @@ def confound_check(
 
 def confound_table(report: dict[str, Any]) -> str:
     """The report's links as a short table, one row per context, action and return."""
-    rows = [f"{'context':<18} {'steps':>7} {'action':<10} {'return':<13} "
+    rows = [f"{'context':<18} {'steps':>7} {'action':<12} {'return':<13} "
             f"{'corr':>6} {'eta^2':>6} {'link':>5} {'top':>6}"]  # fmt: skip
 
     def num(v: float | None, width: int) -> str:
@@ -361,7 +383,7 @@ def confound_table(report: dict[str, Any]) -> str:
         for action, per_return in entry["links"].items():
             for kind, n in per_return.items():
                 rows.append(
-                    f"{context:<18} {entry['steps']:>7} {action:<10} {kind:<13} "
+                    f"{context:<18} {entry['steps']:>7} {action:<12} {kind:<13} "
                     f"{num(n['correlation'], 6)} {num(n['explained_share'], 6)} "
                     f"{num(n['link'], 5)} {num(n['high_return_shift'], 6)}"
                 )
