@@ -162,7 +162,7 @@ def test_independent_actions_and_returns_show_no_link() -> None:
         numbers = _link(report, kind=kind)
         assert abs(numbers["correlation"]) < 0.1
         assert numbers["link"] < 0.15 < CONFOUND_LINK
-    assert report["confounded_contexts"] == []
+    assert report["links_above_threshold"] == []
 
 
 @pytest.mark.parametrize("kind", ["return_to_go", "h_step"])
@@ -175,7 +175,7 @@ def test_linked_actions_and_returns_show_the_link_they_were_built_with(kind: str
     # the state and the return (0.79 here against 0.9).
     assert share - 0.15 <= numbers["explained_share"] <= share + 0.02
     assert numbers["high_return_shift"] > 1.0  # the best returns ask for a bolder action
-    assert report["confounded_contexts"] == ["all"]
+    assert {a["context"] for a in report["links_above_threshold"]} == {"all"}
     assert report["hidden_draws"]["trait"]["correlation_with_return"] > 0.9
 
 
@@ -188,7 +188,8 @@ def test_the_toy_junction_shows_its_link_and_its_hidden_draw(toy: EpisodeDataset
     assert approach["correlation"] < 0
     control = confound_check(synthetic(linked=False), ConfoundConfig.of(horizon=HORIZON))
     assert approach["link"] > 2 * _link(control)["link"]
-    assert "junction_approach" in report["confounded_contexts"]
+    above = {(a["context"], a["return"]) for a in report["links_above_threshold"]}
+    assert {("junction_approach", "return_to_go"), ("free_road", "h_step")} <= above
     assert report["hidden_draws"]["cross_aggressive"]["correlation_with_return"] < -0.2
     assert "revealed" not in report["hidden_draws"]  # it changes within an episode
 
@@ -234,7 +235,7 @@ def test_the_report_is_json_and_reads_back_the_same() -> None:
     text = json.dumps(finite_or_none(report), allow_nan=False)
     assert json.loads(text) == finite_or_none(report)
     assert report["settings"]["folds"] == 4
-    assert "confound (link >= 0.3): all" in confound_table(report)
+    assert "links >= 0.3: all/action_0/return_to_go" in confound_table(report)
 
 
 def test_more_folds_than_episodes_are_refused() -> None:

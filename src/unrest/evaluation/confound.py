@@ -29,8 +29,10 @@ every dataset) and per action dimension and return, the report gives
 * ``high_return_shift``: the mean action residual of the steps whose return residual lies in
   the top ``top_share`` of the context, in units of the action residual's std: what asking for
   a high return asks the action to do;
-* ``link``: sqrt(max(explained_share, 0)), on the scale of a correlation; the check names a
-  context confounded where a link reaches ``CONFOUND_LINK`` (issue 25's 0.3).
+* ``link``: sqrt(max(explained_share, 0)), on the scale of a correlation;
+  ``links_above_threshold`` names each (context, action, return) whose link reaches
+  ``CONFOUND_LINK`` (issue 25's 0.3). Issue 25 asks for two before training: the return with
+  bold gaps at junctions, and the h-step return with the speed on the free road.
 
 A link says that return conditioning has something to act on; it does not say whether the
 return's variation there is luck (the toy's gambles, a hidden draw such as
@@ -347,15 +349,13 @@ def confound_check(
         report_contexts[context] = entry
     lengths = np.array([len(ep) for ep in read.episodes], dtype=np.float64)
     episode_returns = np.array([ep.total_reward for ep in read.episodes])
-    confounded = sorted(
-        {
-            context
-            for context, entry in report_contexts.items()
-            for per_return in entry["links"].values()
-            for numbers in per_return.values()
-            if numbers["link"] is not None and numbers["link"] >= CONFOUND_LINK
-        }
-    )
+    above = [
+        {"context": context, "action": action, "return": kind, "link": numbers["link"]}
+        for context, entry in report_contexts.items()
+        for action, per_return in entry["links"].items()
+        for kind, numbers in per_return.items()
+        if numbers["link"] is not None and numbers["link"] >= CONFOUND_LINK
+    ]
     return {
         "data": dataset.name,
         "env_id": dataset.env_id,
@@ -367,7 +367,7 @@ def confound_check(
         "contexts": report_contexts,
         "hidden_draws": hidden_draws(read),
         "confound_threshold": CONFOUND_LINK,
-        "confounded_contexts": confounded,
+        "links_above_threshold": above,
     }
 
 
@@ -393,10 +393,10 @@ def confound_table(report: dict[str, Any]) -> str:
     )
     rows.append(f"hidden draws vs return: {draws or 'none recorded'}")
     rows.append(f"return vs episode length: {num(report['return_vs_length'], 0).strip()}")
-    found = report["confounded_contexts"]
+    found = [f"{a['context']}/{a['action']}/{a['return']}" for a in report["links_above_threshold"]]
     rows.append(
-        f"confound (link >= {report['confound_threshold']}): {', '.join(found)}"
+        f"links >= {report['confound_threshold']}: {', '.join(found)}"
         if found
-        else f"no confound: every link below {report['confound_threshold']}"
+        else f"no link: every link below {report['confound_threshold']}"
     )
     return "\n".join(rows)
