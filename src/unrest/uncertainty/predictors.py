@@ -345,8 +345,12 @@ def other_episode_neighbours(
 
     Searched in rounds: the 5k nearest rows first, then 4x as many for the rows still short
     of k other-episode rows, up to k + the length of the row's own episode, which holds k of
-    them whatever the own episode's states are. Most rows end in the first round; a row of an
-    episode that holds all but fewer than k rows keeps what the other episodes have."""
+    them whatever the own episode's states are. Most rows end in the first round: on the
+    town's data (232k states, half of a state's 5 nearest its own episode's) 50k rows take
+    1.5 s against 0.9 s for the state-only search. Where no other episode comes near (walks
+    that never cross) the last round reads up to k + an episode's length a row (233k states
+    of 1000-step random walks: 90 s for 20k rows). A row of an episode that holds all but
+    fewer than k rows keeps what the other episodes have."""
     k, n = predictor.k, len(predictor.u)
     enough = np.minimum(k + np.bincount(episode_id)[own], n)  # [M] a width that surely does
     found = np.zeros((len(states), k), dtype=np.int64)
