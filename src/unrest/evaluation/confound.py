@@ -61,7 +61,7 @@ from unrest.data.windows import PackedDataset, pack
 from unrest.envs.toy_driving import ToyDrivingConfig
 
 CONFOUND_LINK = 0.3
-"""A link (eta, on a correlation's scale) at least this large names a confound (issue 25)."""
+"""A link (the square root of the explained share) at least this large is listed (issue 25)."""
 
 # A stop line, light or leader this close is what the town's driving decides on: the autopilot
 # plans its stops from ~25 m (permissive greens) and its braking reaches 30 m at town speeds.
@@ -73,7 +73,7 @@ APPROACH_DISTANCE = 30.0
 
 
 def _toy_contexts(obs: np.ndarray) -> dict[str, np.ndarray]:
-    c = ToyDrivingConfig()
+    c = ToyDrivingConfig()  # the default geometry: a dataset records no env overrides
     visible = obs[:, 2] > 0.5
     # The decision window: the cross vehicle in view, still at its cruise speed (its type not
     # yet shown by braking or accelerating), the ego short of the box. Slow and wait, or keep
