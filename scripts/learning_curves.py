@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from unrest.config import resolve_fit_config
+from unrest.config.collect import CollectConfig
 from unrest.data.io import load_dataset, save_dataset
 from unrest.evaluation.evaluate import ExpertPolicy, evaluate_files, finished_episodes, run_policy
 from unrest.evaluation.jobs import PolicyRecipe
@@ -66,7 +67,8 @@ def curve_suite(args: argparse.Namespace, preset: str) -> Suite:
 
 
 def dataset(args: argparse.Namespace, workers: int) -> Any:
-    path = args.runs / "data" / f"town_{args.collect_episodes}.npz"
+    name = f"town_{args.collect_episodes}" + (f"_dart{args.dart_noise:g}" if args.dart_noise else "")
+    path = args.runs / "data" / f"{name}.npz"
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
         data = expert_dataset(
@@ -76,6 +78,7 @@ def dataset(args: argparse.Namespace, workers: int) -> Any:
             workers=workers,
             progress=not args.quiet,
             env_kwargs={"town": "train", "weather": "train"},
+            settings=CollectConfig.of(dart_noise=args.dart_noise),
         )
         save_dataset(data, path)
     return load_dataset(path)
@@ -117,7 +120,7 @@ def main() -> None:
         nargs="+",
         type=int,
         default=[250, 500, 1000, 2000, 4000],
-        help="optimiser steps of each curve's points, ascending (at least 5)",
+        help="optimiser steps of each curve's points, ascending",
     )
     p.add_argument(
         "--unrest-base-steps",
@@ -127,6 +130,12 @@ def main() -> None:
     )
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1], help="training seeds")
     p.add_argument("--collect-episodes", type=int, default=200, help="expert episodes")
+    p.add_argument(
+        "--dart-noise",
+        type=float,
+        default=0.0,
+        help="DART noise of the collection (unrest collect --dart-noise; results/dart)",
+    )
     p.add_argument(
         "--eval-episodes",
         type=int,

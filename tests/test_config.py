@@ -189,6 +189,7 @@ def test_to_dict_from_dict_round_trip() -> None:
             "planner.target_return=3.5",
             "segmentation.kl=authors",
             "policy.span_as_token=true",
+            "policy.past_actions=false",
             "method=dt",
         ],
     )

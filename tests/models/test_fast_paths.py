@@ -68,6 +68,8 @@ def test_a_span_conditioned_model_reads_one_step_as_the_full_forward() -> None:
         {"condition": "segmented", "span_as_token": True},
         {"condition": "return_to_go"},
         {"condition": "none"},
+        {"condition": "none", "past_actions": False},
+        {"condition": "segmented", "span_as_token": True, "past_actions": False},
     ],
 )
 def test_the_policy_reads_one_step_as_the_full_forward(settings: dict[str, object]) -> None:

@@ -310,6 +310,11 @@ DT_VARIANTS = {
     "no_span_embedding": {"condition": "segmented", "use_span_embedding": False},
     "return_to_go": {"condition": "return_to_go"},
     "none": {"condition": "none"},
+    "return_to_go_no_past_actions": {"condition": "return_to_go", "past_actions": False},
+    "none_no_past_actions": {"condition": "none", "past_actions": False},
+    "span_as_token_no_past_actions": {
+        "condition": "segmented", "span_as_token": True, "past_actions": False
+    },
     "discrete": {"condition": "segmented", "discrete": True, "use_global_return": True},
 }
 
@@ -531,3 +536,23 @@ def test_decision_spec_tokens_per_step() -> None:
     assert decision_spec("return_to_go").tokens_per_step == 3
     assert decision_spec("segmented").tokens_per_step == 3
     assert replace(decision_spec("segmented"), span_as_token=True).tokens_per_step == 4
+    assert decision_spec("none", past_actions=False).tokens_per_step == 1
+    assert decision_spec("return_to_go", past_actions=False).tokens_per_step == 2
+    assert decision_spec("segmented", span_as_token=True, past_actions=False).tokens_per_step == 3
+
+
+@pytest.mark.parametrize("condition", ["none", "return_to_go", "segmented"])
+def test_a_policy_without_past_actions_never_reads_an_action(condition: str) -> None:
+    """The copycat fix: no action of the window, past or present, moves a prediction, while
+    the states of the window still do (the history is read)."""
+    torch.manual_seed(0)
+    model = DecisionTransformer(decision_spec(condition, past_actions=False)).eval()
+    assert not hasattr(model, "embed_action")
+    x = random_inputs()
+    base = dt_forward(model, x)
+    y = {k: v.clone() for k, v in x.items()}
+    y["actions"] = torch.randn_like(y["actions"]) * 5
+    torch.testing.assert_close(dt_forward(model, y), base, atol=0, rtol=0)
+    # the last step's action depends on an earlier state
+    out = dt_forward(model, _changed(x, 0, ("states",)))
+    assert not torch.allclose(out[:, -1], base[:, -1], atol=1e-6)

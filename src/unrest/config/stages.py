@@ -136,6 +136,11 @@ class PolicyConfig:
     gpt: GPTConfig = option(GPTConfig(), "trunk of the policy")
     train: TrainConfig = option(TrainConfig(n_ref=200.0), "optimisation of the policy")
     context: int = option(10, "timesteps per training window", ge=1)
+    past_actions: bool = option(
+        True,
+        "feed the window's past actions to the policy; false reads states and returns only, "
+        "the copycat fix for a history (Wen et al. 2020; results/history)",
+    )
     use_global_return: bool = option(
         True, "concatenate a one-hot of the global return R_t to the action head (UNREST only)"
     )

@@ -58,6 +58,7 @@ def decision_spec(
         act_dim=ctx.dataset.action_spec.model_dim,
         discrete=ctx.dataset.action_spec.is_discrete,
         context=p.context,
+        past_actions=p.past_actions,
         condition=condition,
         gpt=p.gpt,
         horizon=horizon,

@@ -18,6 +18,11 @@ because R^h's mean grows with h, so a pooled z-score still leaves the part that 
 at a given h small next to the part between spans that f_h already carries.
 * ``none`` (BC): ``(x_s, x_a)``.
 
+With ``past_actions`` off, every condition drops ``x_a`` from its timesteps: the policy reads
+a history of returns and states only. It is the copycat fix of Wen et al. 2020
+(https://arxiv.org/abs/2010.14876) in its simplest form, leaving out the input that predicts
+the next action without explaining it (issue 24's remedy 3; results/history). Ours.
+
 The action is read at the token of s_t. UNREST optionally concatenates a one-hot of the
 global return R_t (50 uniform bins over the data's range) before the head (LayerNorm +
 Linear); Box actions are squashed with tanh into the [-1, 1] the data was scaled to, discrete
@@ -64,12 +69,12 @@ class DecisionSpec:
     span_return_std: tuple[float, ...] = ()
     dummy_trained: bool = True  # training held dummy tokens (uncertain parts); else never feed one
     reset_span: int = 0  # the span a tenth of the training's certain chunks reach (0: unknown)
+    past_actions: bool = True  # x_a tokens in the window (off: states and returns only)
 
     @property
     def tokens_per_step(self) -> int:
-        if self.condition == "none":
-            return 2
-        return 4 if (self.condition == "segmented" and self.span_as_token) else 3
+        condition_tokens = {"none": 0, "return_to_go": 1, "segmented": 1 + self.span_as_token}
+        return condition_tokens[self.condition] + 1 + self.past_actions
 
 
 class DecisionTransformer(nn.Module):
@@ -81,7 +86,8 @@ class DecisionTransformer(nn.Module):
         self.spec = spec
         d = spec.gpt.n_embd
         self.embed_state = MemberLinear(1, spec.obs_dim, d)
-        self.embed_action = MemberLinear(1, spec.act_dim, d)
+        if spec.past_actions:
+            self.embed_action = MemberLinear(1, spec.act_dim, d)
         if spec.condition != "none":
             self.embed_return = MemberLinear(1, 1, d)
         if spec.condition == "segmented":
@@ -133,7 +139,6 @@ class DecisionTransformer(nn.Module):
         as indexing the full output, without the last block's work on the other tokens)."""
         s = self.spec
         xs = self.embed_state(states, shared=True)  # [1, B, T, d]
-        xa = self.embed_action(actions, shared=True)
         streams: list[torch.Tensor] = []
         if s.condition != "none":
             if returns is None:
@@ -151,13 +156,18 @@ class DecisionTransformer(nn.Module):
                 streams += [xh, xr * certain] if s.span_as_token else [xr * certain + xh]
             else:
                 streams.append(xr)
-        streams += [xs, xa]
+        streams.append(xs)
+        slot = len(streams) - 1  # the token of s_t within a timestep's n tokens
+        if s.past_actions:
+            streams.append(self.embed_action(actions, shared=True))
         n = len(streams)
-        tokens = interleave(*streams)[:, :, :-1]  # a_T is never needed to predict a_T
+        tokens = interleave(*streams)
+        if s.past_actions:
+            tokens = tokens[:, :, :-1]  # a_T is never needed to predict a_T
         if read is None:
-            feats = self.gpt(tokens)[0][:, n - 2 :: n]  # the token of s_t  # [B, T, d]
+            feats = self.gpt(tokens)[0][:, slot::n]  # [B, T, d]
         else:
-            feats = self.gpt(tokens, read=n * read + n - 2)[0]  # [B, d]
+            feats = self.gpt(tokens, read=n * read + slot)[0]  # [B, d]
         if s.use_global_return:
             if global_returns is None:
                 raise ValueError("the global-return embedding needs global_returns")
