@@ -67,7 +67,8 @@ def curve_suite(args: argparse.Namespace, preset: str) -> Suite:
 
 
 def dataset(args: argparse.Namespace, workers: int) -> Any:
-    name = f"town_{args.collect_episodes}" + (f"_dart{args.dart_noise:g}" if args.dart_noise else "")
+    dart = f"_dart{args.dart_noise:g}" if args.dart_noise else ""
+    name = f"town_{args.collect_episodes}{dart}"
     path = args.runs / "data" / f"{name}.npz"
     if not path.exists():
         path.parent.mkdir(parents=True, exist_ok=True)

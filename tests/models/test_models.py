@@ -313,7 +313,9 @@ DT_VARIANTS = {
     "return_to_go_no_past_actions": {"condition": "return_to_go", "past_actions": False},
     "none_no_past_actions": {"condition": "none", "past_actions": False},
     "span_as_token_no_past_actions": {
-        "condition": "segmented", "span_as_token": True, "past_actions": False
+        "condition": "segmented",
+        "span_as_token": True,
+        "past_actions": False,
     },
     "discrete": {"condition": "segmented", "discrete": True, "use_global_return": True},
 }

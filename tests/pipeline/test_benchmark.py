@@ -256,3 +256,29 @@ def test_the_cpu_suite_collects_dart_data_and_records_it() -> None:
     assert describe_suite(cpu)["collect"] == {"dart_noise": 0.1}
     assert "collect" not in describe_suite(SUITES["smoke"])
     assert CollectConfig.of(**dict(SUITES["smoke"].collect)) == CollectConfig()
+
+
+def test_entries_select_rows_of_a_suite_in_its_order_and_refuse_unknown_names() -> None:
+    cpu = SUITES["paper-cpu"]
+    picked = scaled(cpu, Scale(entries=("DT", "BC")))
+    assert [e.name for e in picked.entries] == ["BC", "DT"]
+    assert describe_suite(picked)["entries"] == ["BC", "DT"]  # a resume with others is refused
+    with pytest.raises(ConfigError, match="--entries 'Bc': no such entry in suite paper-cpu"):
+        scaled(cpu, Scale(entries=("Bc",)))
+
+
+def test_a_selected_variant_whose_base_is_left_out_is_fitted_on_its_own(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # "w/o guided planning" reuses UNREST's run when both run; alone, it gets a run of its own.
+    smoke = SUITES["smoke"]
+    small = replace(smoke, scenarios=smoke.scenarios[:1], eval_episodes=1, side_eval_episodes=1)
+    monkeypatch.setitem(SUITES, "smoke", small)
+    scale = Scale(collect_episodes=4, steps=5, entries=("w/o guided planning",))
+    tables = run_benchmark("smoke", [3], tmp_path, workers=1, progress=False, scale=scale)
+    assert "w/o guided planning" in tables["ablation"]
+    assert "| BC |" not in tables["main"] and EXPERT in tables["main"]
+    assert (tmp_path / "runs" / "w_o_guided_planning" / "seed_3" / "policy" / "done.json").is_file()
+    assert not (tmp_path / "runs" / "unrest").exists()
+    with (tmp_path / "all_episodes.csv").open() as f:
+        assert {r["entry"] for r in csv.DictReader(f)} == {"w/o guided planning", EXPERT}

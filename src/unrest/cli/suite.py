@@ -140,6 +140,15 @@ def benchmark(
             "--help` for the keys), applied after the suite's settings; repeatable",
         ),
     ] = None,
+    entries: Annotated[
+        str | None,
+        typer.Option(
+            "--entries",
+            help="comma-separated names of the entries to run, e.g. 'BC,DT' (default: every "
+            "entry of the suite); the autopilot always runs. An entry whose base is left out "
+            "is fitted on its own",
+        ),
+    ] = None,
     retry_failed: RetryFailedOpt = False,
     quiet: QuietOpt = False,
 ) -> None:
@@ -151,8 +160,9 @@ def benchmark(
     from unrest.pipeline.benchmark import Scale, run_benchmark
 
     seed_list = seeds_of(seeds)
+    names = tuple(n.strip() for n in (entries or "").split(",") if n.strip())
     scale = Scale(
-        preset, steps, collect_episodes, eval_episodes, tuple(set_ or ()), side_eval_episodes
+        preset, steps, collect_episodes, eval_episodes, tuple(set_ or ()), side_eval_episodes, names
     )
     tables = run_benchmark(
         suite,

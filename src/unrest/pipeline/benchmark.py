@@ -78,7 +78,7 @@ def evaluation_seed(train_seed: int, weather: int) -> int:
 class Scale:
     """Overrides of a suite's size, so that one suite runs at the scale a machine allows
     (``unrest benchmark --preset --steps --collect-episodes --eval-episodes --set
-    --side-eval-episodes``)."""
+    --side-eval-episodes --entries``)."""
 
     preset: str | None = None  # None keeps the suite's
     steps: int | None = None  # optimiser steps of every trained model
@@ -86,14 +86,26 @@ class Scale:
     eval_episodes: int | None = None  # per scenario and seed, Table 1
     settings: tuple[str, ...] = ()  # --set assignments applied to every entry, last
     side_eval_episodes: int | None = None  # per scenario and seed, the other tables
+    entries: tuple[str, ...] = ()  # the entries to run, by name (empty: all); the expert always
 
 
 def scaled(suite: Suite, scale: Scale) -> Suite:
     settings = [*suite.settings, *scale.settings]
     if scale.steps is not None:
         settings += [f"{m}.train.steps={scale.steps}" for m in TRAINED_MODELS]
+    entries = suite.entries
+    if scale.entries:
+        names = [e.name for e in suite.entries]
+        unknown = [n for n in scale.entries if n not in names]
+        if unknown:
+            raise ConfigError(
+                f"--entries {unknown[0]!r}: no such entry in suite {suite.name}; its entries: "
+                + ", ".join(names)
+            )
+        entries = tuple(e for e in suite.entries if e.name in scale.entries)
     return replace(
         suite,
+        entries=entries,
         preset=scale.preset or suite.preset,
         collect_episodes=scale.collect_episodes or suite.collect_episodes,
         eval_episodes=scale.eval_episodes or suite.eval_episodes,
@@ -257,7 +269,7 @@ def fitted_run(
     progress: bool,
 ) -> Path:
     config = entry_config(suite, entry, seed)
-    if entry.base is not None:
+    if entry.base is not None and entry.base in entries:  # else: fitted on its own
         base = entries[entry.base]
         base_config = entry_config(suite, base, seed)
         base_run = out / "runs" / slug(base.name) / f"seed_{seed}"
