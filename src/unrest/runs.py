@@ -345,13 +345,27 @@ def check_stage_config(
     JSON too."""
     directory = refuse_links(run_dir, run_dir / stage)
     config_path = directory / "config.json"
-    if (required or config_path.is_file()) and read_json(config_path, RunDirError) != _as_json(
-        expected
-    ):
+    if (required or config_path.is_file()) and _with_defaults(
+        read_json(config_path, RunDirError)
+    ) != _as_json(expected):
         raise RunDirError(
             f"{directory} was made with a different configuration; use a new --out "
             "directory or delete this stage to refit it"
         )
+
+
+def _with_defaults(recorded: Any) -> Any:
+    """A stage's recorded configuration with every option it predates at its default, which is
+    what the code that fitted it did: a run fitted before an option existed stays the same
+    configuration. A record that does not parse (an unknown key, a bad value) is returned as
+    it is, so that the comparison refuses it."""
+    if not isinstance(recorded, dict):
+        return recorded
+    try:
+        filled = to_dict(from_dict(FitConfig, recorded))
+    except (ConfigError, TypeError, ValueError):
+        return recorded
+    return _as_json({key: filled[key] for key in recorded})
 
 
 def begin_stage(run_dir: Path, stage: str, expected: dict[str, Any]) -> bool:

@@ -99,7 +99,18 @@ STAGE_CONFIG_EDITS = {
     "another method": lambda p: p.write_text(
         json.dumps({**json.loads(p.read_text()), "method": "x"})
     ),
+    "another learning rate": lambda p: p.write_text(
+        json.dumps(_with_policy(json.loads(p.read_text()), lambda d: d["train"].update(lr=0.5)))
+    ),
+    "an unknown option": lambda p: p.write_text(
+        json.dumps(_with_policy(json.loads(p.read_text()), lambda d: d.update(hidden=3)))
+    ),
 }
+
+
+def _with_policy(doc: dict[str, Any], edit: Callable[[dict[str, Any]], object]) -> dict[str, Any]:
+    edit(doc["policy"])
+    return doc
 
 
 @pytest.mark.parametrize("edit", STAGE_CONFIG_EDITS, ids=list(STAGE_CONFIG_EDITS))
@@ -113,6 +124,25 @@ def test_evaluate_refuses_a_stage_config_lost_or_edited(
     args = ["evaluate", "--env", TOY, "--run", run, "--episodes", 1, "--quiet"]
     refused(*invoke(*args, "--out", tmp_path / "ev.jsonl"), "policy")
     assert snapshot(tmp_path) == before
+
+
+def test_a_run_fitted_before_an_option_existed_is_evaluated_as_its_default(
+    toy_dt: Path, tmp_path: Path
+) -> None:
+    """A run's records lack the options added after it was fitted (here policy.past_actions);
+    the code that fitted it did what their defaults do, so it is the same configuration."""
+    run = tmp_path / "run"
+    shutil.copytree(toy_dt, run)
+    for path in (run / "policy" / "config.json", run / "run.json"):
+        doc = json.loads(path.read_text())
+        policy = doc["policy"] if "policy" in doc else doc["config"]["policy"]
+        del policy["past_actions"]
+        path.write_text(json.dumps(doc))
+    records = snapshot(run)
+    args = ["evaluate", "--env", TOY, "--run", run, "--episodes", 1, "--quiet"]
+    code, output = invoke(*args, "--out", tmp_path / "ev.jsonl")
+    assert code == 0, output
+    assert snapshot(run) == records  # nothing of the run rewritten
 
 
 # -- results files resumed -------------------------------------------------------------------
