@@ -1,21 +1,21 @@
-"""The table of results/dart/README.md from the evaluation files (eval/<run>.jsonl, one per
-data arm, method and fit seed): mean DS with its 95% stratified bootstrap CI, how the
-episodes' infractions split, and each DART arm's paired difference to the baseline on the
-same (fit seed, episode); writes rows.json beside this script.
+"""A remedy's table from its evaluation files (FOLDER/<arm>_<method>[_s<seed>].jsonl, one per
+arm, method and fit seed, every arm on the same episodes): mean DS with its 95% stratified
+bootstrap CI, how the episodes' infractions split, and each arm's paired difference to the
+first arm (the reference) on the same (fit seed, episode), over the fit seeds every arm of the
+method has; writes the rows as JSON to --out.
 
-    python results/dart/analyse.py /work/dart_runs/eval
+    python scripts/paired_arms.py /work/dart_runs/eval --arms base dart0.1 dart0.05 \
+        --out results/dart/rows.json
 """
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 from pathlib import Path
 
 from unrest.evaluation.statistics import interval, paired_matrix, score_matrix
 
-ARMS = ("base", "dart0.1", "dart0.05")
-METHODS = ("bc", "dt")
 KINDS = (
     "stop_sign",
     "red_light",
@@ -30,28 +30,25 @@ def rows_of(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-EPISODES = 100  # a fit seed counts once every arm of the method has all its episodes
-
-
-def seed_files(folder: Path, arm: str, method: str) -> dict[int, Path]:
+def seed_files(folder: Path, arm: str, method: str, episodes: int) -> dict[int, Path]:
     """{fit seed: eval/<arm>_<method>[_s<seed>].jsonl} of the files with every episode."""
     out = {}
     for path in sorted(folder.glob(f"{arm}_{method}*.jsonl")):
         stem = path.stem[len(f"{arm}_{method}") :]
         if stem and not stem.startswith("_s"):
             continue
-        if len([r for r in rows_of(path) if not r.get("failed")]) >= EPISODES:
+        if len([r for r in rows_of(path) if not r.get("failed")]) >= episodes:
             out[int(stem[2:]) if stem else 0] = path
     return out
 
 
 def scores(
-    folder: Path, arm: str, method: str, seeds: set[int]
+    folder: Path, arm: str, method: str, seeds: set[int], episodes: int
 ) -> tuple[dict[int, dict[int, float]], list[dict]]:
     """{fit seed: {episode: DS}} and the rows of ``seeds``' files."""
     out: dict[int, dict[int, float]] = {}
     every: list[dict] = []
-    for seed, path in seed_files(folder, arm, method).items():
+    for seed, path in seed_files(folder, arm, method, episodes).items():
         if seed not in seeds:
             continue
         rows = [r for r in rows_of(path) if not r.get("failed")]
@@ -61,18 +58,27 @@ def scores(
 
 
 def main() -> None:
-    folder = Path(sys.argv[1])
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("folder", type=Path, help="the evaluation files (and expert.jsonl)")
+    p.add_argument("--arms", nargs="+", required=True, help="arm names, the reference first")
+    p.add_argument("--methods", nargs="+", default=["bc", "dt"], help="method names")
+    p.add_argument(
+        "--episodes", type=int, default=100, help="a file counts once it has this many episodes"
+    )
+    p.add_argument("--out", type=Path, required=True, help="the rows, as JSON")
+    args = p.parse_args()
+    folder, arms, reference = args.folder, args.arms, args.arms[0]
     table = []
     if (folder / "expert.jsonl").exists():
         expert = rows_of(folder / "expert.jsonl")
         ex = interval(score_matrix({0: {int(r["episode"]): r["driving_score"] for r in expert}}))
         table.append({"arm": "autopilot", "method": "expert", "ds": ex.__dict__, "n": ex.n})
-    for method in METHODS:
-        present = [set(seed_files(folder, a, method)) for a in ARMS]
+    for method in args.methods:
+        present = [set(seed_files(folder, a, method, args.episodes)) for a in arms]
         seeds = set.intersection(*(p for p in present if p)) if any(present) else set()
-        base, _ = scores(folder, "base", method, seeds)
-        for arm in ARMS:
-            s, rows = scores(folder, arm, method, seeds)
+        base, _ = scores(folder, reference, method, seeds, args.episodes)
+        for arm in arms:
+            s, rows = scores(folder, arm, method, seeds, args.episodes)
             if not s:
                 continue
             est = interval(score_matrix(s))
@@ -92,16 +98,16 @@ def main() -> None:
                 ),
                 "episodes_blocked": sum(r["infractions"]["blocked"] > 0 for r in rows),
             }
-            if arm != "base":
+            if arm != reference:
                 d = interval(paired_matrix(s, base))
                 row["paired_vs_base"] = d.__dict__
                 row["paired_vs_base_per_fit_seed"] = {
                     str(k): interval(paired_matrix({k: s[k]}, {k: base[k]})).__dict__ for k in s
                 }
             table.append(row)
-    (Path(__file__).parent / "rows.json").write_text(json.dumps(table, indent=1) + "\n")
+    args.out.write_text(json.dumps(table, indent=1) + "\n")
     header = (
-        "data", "method", "n", "DS [95% CI]", "paired diff vs baseline [95% CI]",
+        "arm", "method", "n", "DS [95% CI]", f"paired diff vs {reference} [95% CI]",
         "route completion", "destination", "stop sign", "red light",
         "collision veh (ego-caused) / ped",
         "deviation", "episodes blocked",
