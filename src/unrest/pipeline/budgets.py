@@ -250,11 +250,14 @@ def suite_budgets(
     action: ActionSpec = TOWN_ACTION,
 ) -> dict[str, MethodBudget]:
     """Each Table-1 method's budget at a suite's config (its preset, or ``preset``, under its
-    settings: what ``unrest benchmark`` fits)."""
+    settings and its main entry's: what ``unrest benchmark`` fits)."""
     s = SUITES[suite] if isinstance(suite, str) else suite
+    entry = {e.method: e for e in s.entries if e.table == "main"}
     return {
         m: method_budget(
-            resolve_fit_config(preset or s.preset, assignments=s.settings, method=m),
+            resolve_fit_config(
+                preset or s.preset, assignments=[*s.settings, *entry[m].settings], method=m
+            ),
             obs_dim,
             action,
         )
