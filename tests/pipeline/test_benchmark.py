@@ -208,17 +208,10 @@ def test_smoke_suite_writes_every_table(tmp_path: Path, monkeypatch: pytest.Monk
 @pytest.mark.parametrize("suite_name", sorted(SUITES))
 def test_every_town_suite_policy_acts_on_the_current_observation(suite_name: str) -> None:
     # The inertia fix (TOWN_SETTINGS) holds for every entry, at whatever preset a scale picks.
-    # DT of paper-cpu reads a history without past actions (results/history), the copycat fix
-    # in another form.
     suite = scaled(SUITES[suite_name], Scale(preset="tiny", steps=5))
     for entry in suite.entries:
         config = entry_config(suite, entry, 0)
-        assert config.tt.context_transitions == 0, entry.name
-        if suite_name == "paper-cpu" and entry.name == "DT":
-            assert (config.policy.context, config.policy.past_actions) == (10, False)
-            assert config.planner.max_history == 9
-        else:
-            assert config.policy.context == 1, entry.name
+        assert (config.policy.context, config.tt.context_transitions) == (1, 0), entry.name
 
 
 @pytest.mark.parametrize("context", [1, 4])

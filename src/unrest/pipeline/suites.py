@@ -7,7 +7,7 @@ its tables, and both read it from here.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 from unrest.config import TRAINED_MODELS, Method
@@ -106,23 +106,10 @@ BASE_SWEEP = {"H": 100.0, "eps quantile": 0.95}
 # predict the next one, so a policy that stands keeps standing. BC at tiny, 2,000 steps, on
 # the stochastic town's data (dev seeds 7,000,000+, results/curves/README.md): 9 of 10
 # episodes ended blocked with 5 past steps in its context, none from the observation alone.
-# The return models keep their windows (they estimate, they do not act). Ours.
+# The return models keep their windows (they estimate, they do not act). Ours. A history
+# without the past actions (policy.past_actions=false) was measured and not kept: at the
+# paper-cpu suite's settings it cost DT 8.1 DS on 100 paired dev episodes (results/history).
 TOWN_SETTINGS = ("policy.context=1", "tt.context_transitions=0")
-# DT alone reads a history, of 10 returns and states with no past action (policy.past_actions,
-# the copycat fix; issue 24's remedy 3, results/history/README.md): on 200 paired dev episodes
-# it gained 6.0 DS [+1.2, +10.9] over DT on the current observation, where BC lost 14.2
-# [-22.3, -6.9] and keeps context 1. It acts with its 9 past steps in the window.
-DT_HISTORY = ("policy.context=10", "policy.past_actions=false", "planner.max_history=9")
-
-
-def with_dt_history(entries: tuple[Entry, ...], batch_windows: int) -> tuple[Entry, ...]:
-    """``entries`` with DT reading its history, at ``batch_windows`` windows of 10 a step (so
-    that it reads the suite's transitions per step)."""
-    history = (*DT_HISTORY, f"policy.train.batch_size={batch_windows}")
-    return tuple(replace(e, settings=(*e.settings, *history)) if e.name == "DT" else e
-                 for e in entries)  # fmt: skip
-
-
 # The town runs at 10 Hz for minutes: the paper's c = 20 and H = 100 apply as they are.
 SUITES = {
     "smoke": Suite(
@@ -170,8 +157,7 @@ SUITES = {
                   "segmentation.eps_quantile=0.95",
                   "tt.horizon=1", "tt.beam=4", "tt.expand=1", "tt.context=2",
                   "splt.horizon=1", "cql.n_action_samples=4"),
-        # DT: 64 windows of 10, the fair preset's 640 transitions a step.
-        env_kwargs=(), scenarios=SCENARIOS, entries=with_dt_history(ENTRIES, 64),
+        env_kwargs=(), scenarios=SCENARIOS, entries=ENTRIES,
         # DART data (results/dart: BC +20.4 DS [+15.1, +25.7] on 100 paired dev episodes, DT
         # -0.6 [-8.2, +7.4]): kept by issue 24's rule, a paired difference above 0.
         collect=(("dart_noise", 0.1),),
