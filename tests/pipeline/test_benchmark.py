@@ -282,3 +282,10 @@ def test_a_selected_variant_whose_base_is_left_out_is_fitted_on_its_own(
     assert not (tmp_path / "runs" / "unrest").exists()
     with (tmp_path / "all_episodes.csv").open() as f:
         assert {r["entry"] for r in csv.DictReader(f)} == {"w/o guided planning", EXPERT}
+    # A finished suite resumes (to add a seed, say): its summaries, whose train_seed label is
+    # also a row field, are read back as its own, in the form earlier code wrote them too.
+    for summary in (tmp_path / "eval").rglob("*.summary.json"):
+        doc = json.loads(summary.read_text())
+        assert doc["train_seed"] == 3
+        summary.write_text(json.dumps({**doc, "train_seed": {"mean": 3.0, "std": 0.0}}))
+    assert run_benchmark("smoke", [3], tmp_path, workers=1, progress=False, scale=scale) == tables

@@ -239,7 +239,8 @@ def run_jobs(
 def summarize_file(out: Path, episodes: int, header: dict[str, Any]) -> dict[str, Any]:
     """Summary of the first ``episodes`` episodes of a results file, written beside it."""
     rows = [r for i, r in sorted(finished_episodes(out).items()) if i < episodes]
-    summary = {**header, **summarize(rows)}
+    # A label that is also a row field (the benchmark's train_seed) stays the label.
+    summary = {**header, **{k: v for k, v in summarize(rows).items() if k not in header}}
     write_summary(out, summary)
     return summary
 

@@ -234,7 +234,9 @@ def _ours(out: Path) -> dict[str, Any] | None:
     if isinstance(made_by.get("label"), dict):
         head.update(made_by["label"])
     for key, value in head.items():
-        if key in doc and doc[key] != value:
+        # Summaries written before 2026-12-22 aggregate a numeric label over their rows too.
+        legacy = isinstance(value, int | float) and doc.get(key) == {"mean": value, "std": 0.0}
+        if key in doc and doc[key] != value and not legacy:
             raise ResultsError(
                 f"{summary}: says {key} {json.dumps(doc[key])}, but its {MADE_BY} records "
                 f"{json.dumps(value)}; {remedy}"
