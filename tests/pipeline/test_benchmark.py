@@ -267,6 +267,7 @@ def test_entries_select_rows_of_a_suite_in_its_order_and_refuse_unknown_names() 
         scaled(cpu, Scale(entries=("Bc",)))
 
 
+@pytest.mark.slow  # UNREST's every stage, fitted and evaluated: about 25 CPU-seconds
 def test_a_selected_variant_whose_base_is_left_out_is_fitted_on_its_own(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -282,8 +283,18 @@ def test_a_selected_variant_whose_base_is_left_out_is_fitted_on_its_own(
     assert not (tmp_path / "runs" / "unrest").exists()
     with (tmp_path / "all_episodes.csv").open() as f:
         assert {r["entry"] for r in csv.DictReader(f)} == {"w/o guided planning", EXPERT}
-    # A finished suite resumes (to add a seed, say): its summaries, whose train_seed label is
-    # also a row field, are read back as its own, in the form earlier code wrote them too.
+
+
+def test_a_finished_suite_resumes_from_its_own_summaries(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # To add a seed, say: its summaries, whose train_seed label is also a row field, are read
+    # back as its own, in the form earlier code wrote them too (train_seed's mean and std).
+    smoke = SUITES["smoke"]
+    small = replace(smoke, scenarios=smoke.scenarios[:1], eval_episodes=1, side_eval_episodes=1)
+    monkeypatch.setitem(SUITES, "smoke", small)
+    scale = Scale(collect_episodes=4, steps=5, entries=("BC",))
+    tables = run_benchmark("smoke", [3], tmp_path, workers=1, progress=False, scale=scale)
     for summary in (tmp_path / "eval").rglob("*.summary.json"):
         doc = json.loads(summary.read_text())
         assert doc["train_seed"] == 3
