@@ -267,14 +267,19 @@ def test_entries_select_rows_of_a_suite_in_its_order_and_refuse_unknown_names() 
         scaled(cpu, Scale(entries=("Bc",)))
 
 
-@pytest.mark.slow  # UNREST's every stage, fitted and evaluated: about 25 CPU-seconds
-def test_a_selected_variant_whose_base_is_left_out_is_fitted_on_its_own(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # "w/o guided planning" reuses UNREST's run when both run; alone, it gets a run of its own.
+@pytest.fixture
+def one_episode_smoke(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The smoke suite on its training scenario, one episode an entry."""
     smoke = SUITES["smoke"]
     small = replace(smoke, scenarios=smoke.scenarios[:1], eval_episodes=1, side_eval_episodes=1)
     monkeypatch.setitem(SUITES, "smoke", small)
+
+
+@pytest.mark.slow  # UNREST's every stage, fitted and evaluated: about 25 CPU-seconds
+def test_a_selected_variant_whose_base_is_left_out_is_fitted_on_its_own(
+    tmp_path: Path, one_episode_smoke: None
+) -> None:
+    # "w/o guided planning" reuses UNREST's run when both run; alone, it gets a run of its own.
     scale = Scale(collect_episodes=4, steps=5, entries=("w/o guided planning",))
     tables = run_benchmark("smoke", [3], tmp_path, workers=1, progress=False, scale=scale)
     assert "w/o guided planning" in tables["ablation"]
@@ -286,13 +291,10 @@ def test_a_selected_variant_whose_base_is_left_out_is_fitted_on_its_own(
 
 
 def test_a_finished_suite_resumes_from_its_own_summaries(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, one_episode_smoke: None
 ) -> None:
     # To add a seed, say: its summaries, whose train_seed label is also a row field, are read
     # back as its own, in the form earlier code wrote them too (train_seed's mean and std).
-    smoke = SUITES["smoke"]
-    small = replace(smoke, scenarios=smoke.scenarios[:1], eval_episodes=1, side_eval_episodes=1)
-    monkeypatch.setitem(SUITES, "smoke", small)
     scale = Scale(collect_episodes=4, steps=5, entries=("BC",))
     tables = run_benchmark("smoke", [3], tmp_path, workers=1, progress=False, scale=scale)
     for summary in (tmp_path / "eval").rglob("*.summary.json"):
