@@ -72,13 +72,12 @@ def collect(
     typer.echo(f"wrote {path}")
 
 
-def _recipe_option(flag: str, name: str) -> Any:
-    """A make-dataset flag setting ``LocomotionDataConfig``'s field ``name``."""
-    return typer.Option(flag, **option_range(LocomotionDataConfig, name))
-
-
-def _recipe_default(name: str) -> Any:
-    return field_default(LocomotionDataConfig, name)
+def _field_option(config: type, name: str, help_prefix: str = "") -> Any:
+    """The flag ``--name`` setting ``config``'s field ``name``: its range and help."""
+    keywords = option_range(config, name)
+    return typer.Option(
+        f"--{name.replace('_', '-')}", **{**keywords, "help": help_prefix + keywords["help"]}
+    )
 
 
 @app.command("make-dataset")
@@ -125,27 +124,27 @@ def make_dataset(
             "rollouts use seeds derived from it",
         ),
     ] = 0,
-    sac_steps: Annotated[int, _recipe_option("--sac-steps", "sac_steps")] = _recipe_default(
-        "sac_steps"
+    sac_steps: Annotated[int, _field_option(LocomotionDataConfig, "sac_steps")] = field_default(
+        LocomotionDataConfig, "sac_steps"
     ),
     target_score: Annotated[
-        float, _recipe_option("--target-score", "target_score")
-    ] = _recipe_default("target_score"),
-    eval_every: Annotated[int, _recipe_option("--eval-every", "eval_every")] = _recipe_default(
-        "eval_every"
+        float, _field_option(LocomotionDataConfig, "target_score")
+    ] = field_default(LocomotionDataConfig, "target_score"),
+    eval_every: Annotated[int, _field_option(LocomotionDataConfig, "eval_every")] = field_default(
+        LocomotionDataConfig, "eval_every"
     ),
     eval_episodes: Annotated[
-        int, _recipe_option("--eval-episodes", "eval_episodes")
-    ] = _recipe_default("eval_episodes"),
+        int, _field_option(LocomotionDataConfig, "eval_episodes")
+    ] = field_default(LocomotionDataConfig, "eval_episodes"),
     expert_steps: Annotated[
-        int, _recipe_option("--expert-steps", "expert_steps")
-    ] = _recipe_default("expert_steps"),
-    transitions: Annotated[int, _recipe_option("--transitions", "transitions")] = _recipe_default(
-        "transitions"
+        int, _field_option(LocomotionDataConfig, "expert_steps")
+    ] = field_default(LocomotionDataConfig, "expert_steps"),
+    transitions: Annotated[int, _field_option(LocomotionDataConfig, "transitions")] = field_default(
+        LocomotionDataConfig, "transitions"
     ),
     learning_starts: Annotated[
-        int, _recipe_option("--learning-starts", "learning_starts")
-    ] = _recipe_default("learning_starts"),
+        int, _field_option(LocomotionDataConfig, "learning_starts")
+    ] = field_default(LocomotionDataConfig, "learning_starts"),
     policies: Annotated[
         Path | None,
         typer.Option(
@@ -177,14 +176,6 @@ def make_dataset(
     typer.echo(f"wrote {path}")
 
 
-def _check_option(name: str) -> Any:
-    """The --confound flag setting ``ConfoundConfig``'s field ``name``: its range and help."""
-    keywords = option_range(ConfoundConfig, name)
-    return typer.Option(
-        f"--{name.replace('_', '-')}", **{**keywords, "help": f"--confound: {keywords['help']}"}
-    )
-
-
 @app.command()
 @guard
 def info(
@@ -201,18 +192,24 @@ def info(
             "recorded hidden draws move the return (prints a table; see --json, --out)",
         ),
     ] = False,
-    horizon: Annotated[int, _check_option("horizon")] = field_default(ConfoundConfig, "horizon"),
-    folds: Annotated[int, _check_option("folds")] = field_default(ConfoundConfig, "folds"),
-    neighbours: Annotated[int, _check_option("neighbours")] = field_default(
-        ConfoundConfig, "neighbours"
+    horizon: Annotated[
+        int, _field_option(ConfoundConfig, "horizon", "--confound: ")
+    ] = field_default(ConfoundConfig, "horizon"),
+    folds: Annotated[int, _field_option(ConfoundConfig, "folds", "--confound: ")] = field_default(
+        ConfoundConfig, "folds"
     ),
-    top_share: Annotated[float, _check_option("top_share")] = field_default(
-        ConfoundConfig, "top_share"
+    neighbours: Annotated[
+        int, _field_option(ConfoundConfig, "neighbours", "--confound: ")
+    ] = field_default(ConfoundConfig, "neighbours"),
+    top_share: Annotated[
+        float, _field_option(ConfoundConfig, "top_share", "--confound: ")
+    ] = field_default(ConfoundConfig, "top_share"),
+    max_steps: Annotated[
+        int, _field_option(ConfoundConfig, "max_steps", "--confound: ")
+    ] = field_default(ConfoundConfig, "max_steps"),
+    seed: Annotated[int, _field_option(ConfoundConfig, "seed", "--confound: ")] = field_default(
+        ConfoundConfig, "seed"
     ),
-    max_steps: Annotated[int, _check_option("max_steps")] = field_default(
-        ConfoundConfig, "max_steps"
-    ),
-    seed: Annotated[int, _check_option("seed")] = field_default(ConfoundConfig, "seed"),
     as_json: Annotated[
         bool, typer.Option("--json", help="--confound: print the check's JSON, not the table")
     ] = False,
